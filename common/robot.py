@@ -1,0 +1,206 @@
+"""The hexapod: leg kinematics, kinematic boxes (eq. 7), tripods and rotations.
+
+Frames: world (x along the field's walking axis, z up); body (origin at the CoM, x forward, y left, z up),
+rotated from world by ZYX Euler angles (roll, pitch, yaw); leg i (origin at hip i, x along the mounting
+direction α_i, z up). Leg joint angles q = (coxa yaw, femur pitch, tibia) follow RobotConfig's convention.
+
+The kinematic box of eq. (7) is searched once per process on the exact planar workspace (an IK membership grid,
+the dense limit of the paper's sampled point cloud), then shrunk by a margin, so that every point inside it is
+reachable within the joint ranges. The paper writes R_Z(α_i) for the body→leg rotation; rotating a body vector
+into leg i's frame is R_Z(-α_i), which is what we use.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from common.config import RobotConfig
+
+TRIPODS = (np.array([0, 2, 4]), np.array([1, 3, 5]))
+"""Leg indices (0-based) of the tripods: c = 0 → legs 1, 3, 5 in contact; c = 1 → legs 2, 4, 6 (§3.2)."""
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def euler_to_matrix(euler) -> np.ndarray:
+    """Body→world rotation R = R_z(yaw) R_y(pitch) R_x(roll) for euler = (roll, pitch, yaw)."""
+    r, p, y = euler
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def plane_attitude(points: np.ndarray, yaw: float = 0.0) -> np.ndarray:
+    """(roll, pitch, yaw) whose body z axis is the upward normal of the plane through three points."""
+    n = np.cross(points[1] - points[0], points[2] - points[0])
+    n = n / np.linalg.norm(n)
+    if n[2] < 0:
+        n = -n
+    # Body z = R e_z; with yaw fixed, solve roll/pitch from n expressed in the yaw-rotated frame.
+    nl = rot_z(-yaw) @ n
+    pitch = np.arctan2(nl[0], nl[2])
+    roll = np.arctan2(-nl[1], np.hypot(nl[0], nl[2]))
+    return np.array([roll, pitch, yaw])
+
+
+class Hexapod:
+    """Geometry, kinematics and kinematic boxes of the robot. All lengths in metres, body frame unless named."""
+
+    def __init__(self, cfg: RobotConfig | None = None):
+        self.cfg = cfg or RobotConfig()
+        c = self.cfg
+        self.hip_yaw = np.asarray(c.hip_yaw, dtype=float)
+        r = c.body_length / 2
+        self.hip_position = np.stack([r * np.cos(self.hip_yaw), r * np.sin(self.hip_yaw), np.zeros(6)], axis=1)
+        self.link_lengths = np.array([c.coxa, c.femur, c.tibia])
+        # Body→leg rotations R_z(-α_i) (6, 3, 3) and their inverses.
+        self.leg_rot = np.stack([rot_z(-a) for a in self.hip_yaw])
+        center_leg, self.box_half = _kinematic_box(c)
+        self.box_center_leg = center_leg
+        self.box_center = self.hip_position + np.einsum("iba,b->ia", self.leg_rot, center_leg)
+
+    # ----- single-leg kinematics -------------------------------------------------------------------------------
+    def fk_leg(self, q) -> np.ndarray:
+        """Foot position in the leg frame for joint angles q (..., 3)."""
+        q = np.asarray(q, dtype=float)
+        l1, l2, l3 = self.link_lengths
+        rho = l1 + l2 * np.cos(q[..., 1]) + l3 * np.cos(q[..., 1] + q[..., 2])
+        z = l2 * np.sin(q[..., 1]) + l3 * np.sin(q[..., 1] + q[..., 2])
+        return np.stack([rho * np.cos(q[..., 0]), rho * np.sin(q[..., 0]), z], axis=-1)
+
+    def fk(self, leg: int, q) -> np.ndarray:
+        """Foot position of leg `leg` (0-based) in the body frame."""
+        return self.hip_position[leg] + self.fk_leg(q) @ self.leg_rot[leg]
+
+    def ik_leg(self, p) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised IK in the leg frame: (q (..., 3), valid (...)). Invalid rows hold NaN angles."""
+        return _ik_leg(self.cfg, np.asarray(p, dtype=float))
+
+    def ik(self, leg: int, foot_body) -> np.ndarray | None:
+        """Joint angles within the ranges that put leg `leg`'s foot at `foot_body` (body frame), or None."""
+        p_leg = self.leg_rot[leg] @ (np.asarray(foot_body, dtype=float) - self.hip_position[leg])
+        q, ok = self.ik_leg(p_leg)
+        return q if bool(ok) else None
+
+    # ----- kinematic boxes (eq. 7) -----------------------------------------------------------------------------
+    def box_coords(self, legs, feet_world, com, euler) -> np.ndarray:
+        """Position of each foot relative to its box centre, in its leg frame, divided by the half-size.
+
+        legs (k,), feet_world (k, 3) → (k, 3); the foot is inside its box iff every |entry| ≤ 1.
+        """
+        legs = np.asarray(legs)
+        r_wb = euler_to_matrix(euler)
+        body = (np.asarray(feet_world, dtype=float) - np.asarray(com, dtype=float)) @ r_wb  # R^T (p - r)
+        rel = body - self.box_center[legs]
+        local = np.einsum("kab,kb->ka", self.leg_rot[legs], rel)
+        return local / self.box_half
+
+    def in_box(self, leg: int, foot_world, com, euler) -> bool:
+        """Eq. (7) for one leg."""
+        return bool(np.all(np.abs(self.box_coords([leg], [foot_world], com, euler)) <= 1.0))
+
+    def box_center_world(self, legs, com, euler) -> np.ndarray:
+        """World positions of the box centres of `legs` at body pose (com, euler)."""
+        return np.asarray(com, dtype=float) + self.box_center[np.asarray(legs)] @ euler_to_matrix(euler).T
+
+    def joint_angles(self, feet_world, com, euler) -> np.ndarray:
+        """IK of all six legs for world feet (6, 3) at a body pose; NaN rows where out of range."""
+        body = (np.asarray(feet_world, dtype=float) - com) @ euler_to_matrix(euler)
+        p_leg = np.einsum("kab,kb->ka", self.leg_rot, body - self.hip_position)
+        q, _ = self.ik_leg(p_leg)
+        return q
+
+
+def _in_ranges(cfg: RobotConfig, q2: np.ndarray, q3: np.ndarray, eps: float = 1e-9) -> np.ndarray:
+    ok = np.zeros(np.broadcast(q2, q3).shape, dtype=bool)
+    for lo2, hi2, lo3, hi3 in cfg.knee_configs:
+        ok |= (q2 >= lo2 - eps) & (q2 <= hi2 + eps) & (q3 >= lo3 - eps) & (q3 <= hi3 + eps)
+    return ok
+
+
+def _ik_planar(cfg: RobotConfig, rho: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Femur/tibia angles reaching (rho, z) in the leg plane; tries both elbow solutions."""
+    l2, l3 = cfg.femur, cfg.tibia
+    u = rho - cfg.coxa
+    c3 = (u * u + z * z - l2 * l2 - l3 * l3) / (2 * l2 * l3)
+    reach = np.abs(c3) <= 1.0 + 1e-12
+    c3 = np.clip(c3, -1.0, 1.0)
+    q2_out = np.full(np.broadcast(rho, z).shape, np.nan)
+    q3_out = np.full_like(q2_out, np.nan)
+    ok = np.zeros(q2_out.shape, dtype=bool)
+    for sign in (-1.0, 1.0):  # knee folding down first: it is the robot's normal posture
+        q3 = sign * np.arccos(c3)
+        q2 = np.arctan2(z, u) - np.arctan2(l3 * np.sin(q3), l2 + l3 * np.cos(q3))
+        q2 = (q2 + np.pi) % (2 * np.pi) - np.pi
+        good = reach & _in_ranges(cfg, q2, q3) & ~ok
+        q2_out = np.where(good, q2, q2_out)
+        q3_out = np.where(good, q3, q3_out)
+        ok |= good
+    return q2_out, q3_out, ok
+
+
+def _ik_leg(cfg: RobotConfig, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    q1 = np.arctan2(y, x)
+    rho = np.hypot(x, y)
+    q2, q3, ok = _ik_planar(cfg, rho, z)
+    ok &= (q1 >= cfg.coxa_range[0] - 1e-9) & (q1 <= cfg.coxa_range[1] + 1e-9) & (rho > 0)
+    q = np.stack([q1, q2, q3], axis=-1)
+    q[~ok] = np.nan
+    return q, ok
+
+
+@functools.lru_cache(maxsize=8)
+def _kinematic_box(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Largest-volume leg-frame box [x0, x1] × [-b_y, b_y] × [z0, z1] with every point reachable.
+
+    A point (x, y, z) of the leg frame is reachable iff its coxa angle atan2(y, x) is in range and
+    (rho, z) = (hypot(x, y), z) lies in the planar workspace W. For a box with x0 > 0 the coxa condition is
+    b_y ≤ x0 tan(45°), and the box's rho spans [x0, hypot(x1, b_y)], so the box is reachable iff that
+    rho-interval times [z0, z1] lies in W. W is rasterised by IK membership; the search enumerates z-intervals,
+    the rho-runs fully inside W for them, and the best (x0, x1, b_y) in each run.
+    """
+    h = cfg.box_grid
+    reach = cfg.coxa + cfg.femur + cfg.tibia
+    rho = np.arange(0.0, reach + h, h)
+    zs = np.arange(-reach, reach + h, h)
+    grid = _ik_planar(cfg, rho[:, None], zs[None, :])[2]
+    rows = np.flatnonzero(grid.any(axis=0))
+    tan_c = np.tan(min(-cfg.coxa_range[0], cfg.coxa_range[1]))
+    best = (0.0, None)
+    for j0 in rows:
+        col = np.ones(len(rho), dtype=bool)
+        for j1 in range(j0, len(zs)):
+            col &= grid[:, j1]
+            if not col.any():
+                break
+            hz = zs[j1] - zs[j0]
+            idx = np.flatnonzero(col)
+            for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
+                ra, rb = rho[run[0]], rho[run[-1]]
+                x0 = np.arange(max(ra, h), rb, h)[:, None]
+                by = np.minimum(np.linspace(0.0, rb, 64)[None, :], x0 * tan_c)
+                x1 = np.sqrt(np.maximum(rb**2 - by**2, 0.0))
+                vol = np.clip(x1 - x0, 0.0, None) * by * hz
+                if vol.size and vol.max() > best[0]:
+                    i, k = np.unravel_index(vol.argmax(), vol.shape)
+                    best = (vol[i, k], (x0[i, 0], x1[i, k], by[i, k], zs[j0], zs[j1]))
+    if best[1] is None:
+        raise ValueError("the joint ranges leave no reachable box")
+    x0, x1, by, z0, z1 = best[1]
+    m = cfg.box_margin
+    center = np.array([(x0 + x1) / 2, 0.0, (z0 + z1) / 2])
+    half = np.array([(x1 - x0) / 2 - m, by - m, (z1 - z0) / 2 - m])
+    if np.any(half <= 0):
+        raise ValueError("box margin exceeds the reachable box")
+    return center, half

@@ -1,0 +1,101 @@
+"""The candidate transition (what the TFM is asked) and its verdict: the small interface between the pile MDP and
+the transition feasibility model, in process or across the bus."""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class Reason(str, enum.Enum):
+    """Why a transition was accepted or rejected."""
+
+    OK = "ok"
+    KINEMATIC_START = "kinematic_start"
+    """A stance foot is outside its box at t = 0."""
+    KINEMATIC_END = "kinematic_end"
+    """A stance foot is outside its box at t = T."""
+    SWING_UNREACHABLE = "swing_unreachable"
+    """A swing target is outside its box at t = T."""
+    DYNAMICS = "dynamics"
+    """Endpoints are kinematically valid, but no force/state trajectory satisfies the SRBD, the stance boxes along
+    the horizon, unilateral forces and the friction cones (or the solver could not prove one)."""
+    TIME_LIMIT = "time_limit"
+    """The solver hit its wall-clock cap; classified infeasible."""
+    INVALID_INPUT = "invalid_input"
+    """NaN, wrong shape or positions far outside the field; the solver was not called."""
+
+    @property
+    def kinematic(self) -> bool:
+        return self in (Reason.KINEMATIC_START, Reason.KINEMATIC_END, Reason.SWING_UNREACHABLE)
+
+
+@dataclass(frozen=True)
+class TransitionRequest:
+    """Everything the TFM needs to decide one tripod transition. Start and target are at rest (§3.2)."""
+
+    com0: np.ndarray
+    """(3,) CoM at t = 0, world frame."""
+    euler0: np.ndarray
+    """(3,) (roll, pitch, yaw) at t = 0."""
+    com1: np.ndarray
+    """(3,) CoM at t = T."""
+    euler1: np.ndarray
+    """(3,) (roll, pitch, yaw) at t = T."""
+    stance_feet: np.ndarray
+    """(3, 3) footholds of the stance tripod, in the order of `common.robot.TRIPODS[stance_tripod]`."""
+    swing_feet: np.ndarray
+    """(3, 3) swing targets, in the order of `TRIPODS[1 - stance_tripod]`."""
+    stance_tripod: int
+    """c of §3.2: 0 → legs 1, 3, 5 in stance; 1 → legs 2, 4, 6."""
+    duration: float
+    """T (s)."""
+
+    def as_dict(self) -> dict:
+        return {
+            "com0": self.com0,
+            "euler0": self.euler0,
+            "com1": self.com1,
+            "euler1": self.euler1,
+            "stance_feet": self.stance_feet,
+            "swing_feet": self.swing_feet,
+            "stance_tripod": int(self.stance_tripod),
+            "duration": float(self.duration),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TransitionRequest":
+        """Build from a decoded mapping; arrays become float64. Shapes are checked by the TFM, not here."""
+        arr = {k: np.asarray(d[k], dtype=np.float64) for k in ("com0", "euler0", "com1", "euler1", "stance_feet", "swing_feet")}
+        return cls(**arr, stance_tripod=int(d["stance_tripod"]), duration=float(d["duration"]))
+
+
+@dataclass
+class FeasibilityResult:
+    """The TFM's verdict on one TransitionRequest."""
+
+    feasible: bool
+    reason: Reason
+    solve_time: float = 0.0
+    """Wall time of the whole check (s), endpoint check included."""
+    iterations: int = 0
+    """Ipopt iterations (0 when the NLP was not reached)."""
+    message: str = ""
+    """Solver status or the description of an invalid input."""
+    trajectory: dict | None = field(default=None, repr=False)
+    """Optional: {"t": (N+1,), "x": (N+1, 12), "f": (N, 3, 3)} for plots."""
+
+    def as_dict(self) -> dict:
+        return {
+            "feasible": bool(self.feasible),
+            "reason": self.reason.value,
+            "solve_time": float(self.solve_time),
+            "iterations": int(self.iterations),
+            "message": self.message,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FeasibilityResult":
+        return cls(bool(d["feasible"]), Reason(d["reason"]), float(d["solve_time"]), int(d["iterations"]), str(d.get("message", "")))
