@@ -55,6 +55,10 @@ class RobotConfig:
     between the grid points the search used."""
     box_grid: float = 2 * MM
     """Resolution of the workspace grid the kinematic box is searched on."""
+    box_min_height: float = 40 * MM
+    """The box is the one with the largest horizontal footprint among those at least this tall. The volume-optimal
+    box (54 mm tall) is 40 mm deep radially; 40 mm of height still covers an E3 stair rise (25 mm) plus body tilt,
+    and the rest goes to the footprint, which sets the step length and how many piles a foot can choose from."""
 
 
 @dataclass(frozen=True)
@@ -108,15 +112,16 @@ class EnvConfig:
     """Np, the number of piles of the field (E4 has its own fixed count)."""
     max_piles: int = 600
     """Observations are padded to this many piles with a mask, so fields of 400–600 piles batch together."""
-    n_candidates: int = 8
-    """n_p of eq. (3): the selector k picks among this many piles nearest to a swing leg's box centre."""
+    n_candidates: int = 5
+    """n_p of eq. (3): the selector k picks among this many piles nearest to a swing leg's box centre. Not in the
+    paper. The box holds ~3 piles of a 600-pile field; beyond the 5th nearest a pile is rarely inside it."""
     n_local: int = 16
     """Piles around each swing leg's current box centre given to the policy's foothold head."""
-    max_dcom_xy: float = 50 * MM
-    """Action scale: |ΔCoM_x|, |ΔCoM_y| at most this per step."""
-    max_dcom_z: float = 20 * MM
+    max_dcom_xy: float = 40 * MM
+    """Action scale: |ΔCoM_x|, |ΔCoM_y| at most this per step (the stance boxes allow ~50 mm of travel)."""
+    max_dcom_z: float = 15 * MM
     """Action scale: |ΔCoM_z| at most this per step."""
-    max_datt: float = 10 * DEG
+    max_datt: float = 5 * DEG
     """Action scale: |Δroll|, |Δpitch| at most this per step."""
     max_steps: int = 300
     """Episode cap (§4.2); reaching it truncates."""
@@ -140,3 +145,135 @@ class EnvConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     tfm: TFMConfig = field(default_factory=TFMConfig)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Policy and value networks of §3.4 / Fig. 2 (`common.policy`). The paper gives the structure (GAT over the
+    piles, FC1–FC3, O1 → FC4 → O2, diagonal Gaussian with a standalone σ) but no sizes; the sizes here are chosen
+    for a 2-core CPU learner (STACK.md, "GAT on CPU")."""
+
+    n_local: int = 16
+    """Piles per swing leg in the observation's "local_idx"; must equal EnvConfig.n_local (the foothold head
+    concatenates them in nearest-first order)."""
+    gat_layers: int = 2
+    """Graph-attention layers over the pile graph (eq. 13–15)."""
+    gat_heads: int = 4
+    """K of eq. (13): independent attention heads, averaged."""
+    gat_dim: int = 32
+    """Width of every GAT layer's output node feature h'."""
+    gat_negative_slope: float = 0.2
+    """Slope of the LeakyReLU in eq. (15) (Veličković et al. use 0.2)."""
+    local_dim: int = 16
+    """Per-pile feature of the foothold head: an MLP of [node embedding, local_rel] shared by all legs and ranks."""
+    leg_dim: int = 32
+    """Per-swing-leg local feature: a linear map of that leg's L per-pile features concatenated nearest first."""
+    trunk_cells: tuple[int, ...] = (256, 256, 128)
+    """FC1, FC2, FC3 widths; FC1 takes [mean-pool, max-pool of the node embeddings, proprio, leg features]."""
+    fc4_cells: int = 128
+    """FC4 width; FC4 takes [FC3 output, O1 output, leg features] and feeds O2 (the 3 foothold selectors)."""
+    init_log_std: float = 0.0
+    """Initial log σ of the standalone scale (TorchRL's AddStateIndependentNormalScale default: σ = 1)."""
+    scale_lb: float = 1e-4
+    """Lower bound of σ (tensordict's default; ppo_mujoco uses 1e-8)."""
+    critic_shares_encoder: bool = False
+    """False: the value network has its own encoder of the same design (separate weights). True: it reuses the
+    actor's GAT through a detached copy of its output (cheaper, but the value loss cannot shape the encoder)."""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Clipped PPO with a GAE critic (§3.4). Defaults follow TorchRL's `sota-implementations/ppo` MuJoCo config
+    (`config_mujoco.yaml`) except where a line says otherwise."""
+
+    gamma: float = 0.99
+    """Discount (reference 0.99)."""
+    gae_lambda: float = 0.95
+    """GAE λ (reference 0.95)."""
+    clip_epsilon: float = 0.2
+    """PPO ratio clip ε of eq. (17) (reference 0.2)."""
+    ppo_epochs: int = 10
+    """Passes over each collected batch (reference 10)."""
+    mini_batch_size: int = 512
+    """Frames per gradient step. Reference 64; raised because the cost of a minibatch is dominated by encoding its
+    distinct pile fields (~20 in a 2048-frame batch), which 64 frames would barely amortise."""
+    lr: float = 3e-4
+    """Adam learning rate (reference 3e-4)."""
+    adam_eps: float = 1e-5
+    """Adam ε (reference 1e-5)."""
+    anneal_lr: bool = True
+    """Decrease the learning rate linearly to 0 over `total_frames` (reference True)."""
+    total_frames: int = 1_000_000
+    """Frames over which the learning rate is annealed (reference 1M; the paper trains 1M time steps)."""
+    critic_coeff: float = 0.25
+    """Weight of the value loss (reference 0.25). Actor and critic are clipped separately, so with Adam this
+    mostly sets the relative step of the critic only through ε."""
+    entropy_coeff: float = 0.0
+    """Entropy bonus weight (reference 0.0)."""
+    loss_critic_type: str = "l2"
+    """Value loss, eq. (20) (reference "l2")."""
+    normalize_advantage: bool = True
+    """Standardise advantages per minibatch (the reference does)."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm clip applied to the actor's and the critic's gradients separately (TorchRL PPO tutorial: 1.0;
+    the MuJoCo reference has none)."""
+    recompute_advantage: bool = True
+    """Recompute GAE with the current critic at the start of every epoch, as the reference does; False computes
+    it once per batch."""
+    seed: int = 0
+    """Seeds the learner's minibatch generator and, at construction, torch's global RNG (network init)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run of `deploy.serial` (and the run-level settings the distributed learner shares)."""
+
+    env: str = "E1"
+    """Terrain kind E1..E4."""
+    n_piles: int = 600
+    """Np of the fields."""
+    feasibility: str = "tfm"
+    """"tfm" or "kinematic" (the paper's without-TFM baseline)."""
+    total_steps: int = 1_000_000
+    """Environment steps to collect (the paper: 1M)."""
+    num_envs: int = 4
+    """Environments stepped together (one batch of actions per step)."""
+    frames_per_batch: int = 2048
+    """Frames per PPO update (reference 2048); split evenly over the environments."""
+    checkpoint_every: int = 10
+    """Write a checkpoint every this many updates (and always at exit)."""
+    logdir: str = "runs"
+    """TensorBoard and checkpoint root; a run writes to <logdir>/<name>/."""
+    name: str = ""
+    """Run name; empty: <env>_<feasibility>_<piles>_s<seed>."""
+    seed: int = 0
+    """Seeds the networks, the learner and the environments."""
+    resume: bool = False
+    """Continue from <logdir>/<name>/checkpoint.pt if it exists."""
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """The Zenoh bus of a run and the feasibility pool on it (common.bus, feasibility_workers, actors.dispatcher)."""
+
+    run: str = "default"
+    """Run name: every key lives under hexapod/<run>/, so two runs can share one router without mixing."""
+    endpoint: str = "tcp/127.0.0.1:7447"
+    """The router's endpoint: routers listen on it, every other process connects to it as a client."""
+    request_timeout: float = 5.0
+    """Timeout of one feasibility `get` (s). A solve is capped at TFMConfig.max_wall_time (0.25 s) and a worker
+    queues at most max_in_flight_per_worker requests per dispatcher, so 5 s means a hung worker, not a slow one;
+    the request is then re-sent to another worker."""
+    max_in_flight_per_worker: int = 2
+    """Requests one dispatcher keeps outstanding per worker: one being solved plus one waiting in the worker's
+    queue, so the worker never idles for a round trip, while a dying worker takes few requests with it."""
+    max_attempts: int = 6
+    """Dispatches of one request before the dispatcher gives up and reports it infeasible (reason time_limit)."""
+    suspect_time: float = 1.0
+    """A worker whose `get` ended with no reply (it died or is leaving) gets no new request for this long (s),
+    unless its liveliness token is seen again; this bridges the few ms before its token's deletion arrives."""
+    worker_queue: int = 16
+    """Requests a worker holds (being solved + waiting) before it answers "busy"; above every dispatcher's
+    in-flight bound times the expected number of actors."""
+    metrics_period: float = 1.0
+    """Seconds between two Metrics puts of a worker or dispatcher owner."""

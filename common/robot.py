@@ -162,7 +162,8 @@ def _ik_leg(cfg: RobotConfig, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @functools.lru_cache(maxsize=8)
 def _kinematic_box(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Largest-volume leg-frame box [x0, x1] × [-b_y, b_y] × [z0, z1] with every point reachable.
+    """Leg-frame box [x0, x1] × [-b_y, b_y] × [z0, z1] with every point reachable: of the boxes at least
+    cfg.box_min_height tall, the one with the largest horizontal footprint (ties: the taller).
 
     A point (x, y, z) of the leg frame is reachable iff its coxa angle atan2(y, x) is in range and
     (rho, z) = (hypot(x, y), z) lies in the planar workspace W. For a box with x0 > 0 the coxa condition is
@@ -185,16 +186,18 @@ def _kinematic_box(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray]:
             if not col.any():
                 break
             hz = zs[j1] - zs[j0]
+            if hz < cfg.box_min_height:
+                continue
             idx = np.flatnonzero(col)
             for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
                 ra, rb = rho[run[0]], rho[run[-1]]
                 x0 = np.arange(max(ra, h), rb, h)[:, None]
                 by = np.minimum(np.linspace(0.0, rb, 64)[None, :], x0 * tan_c)
                 x1 = np.sqrt(np.maximum(rb**2 - by**2, 0.0))
-                vol = np.clip(x1 - x0, 0.0, None) * by * hz
-                if vol.size and vol.max() > best[0]:
-                    i, k = np.unravel_index(vol.argmax(), vol.shape)
-                    best = (vol[i, k], (x0[i, 0], x1[i, k], by[i, k], zs[j0], zs[j1]))
+                score = np.clip(x1 - x0, 0.0, None) * by * (1.0 + 1e-3 * hz)
+                if score.size and score.max() > best[0]:
+                    i, k = np.unravel_index(score.argmax(), score.shape)
+                    best = (score[i, k], (x0[i, 0], x1[i, k], by[i, k], zs[j0], zs[j1]))
     if best[1] is None:
         raise ValueError("the joint ranges leave no reachable box")
     x0, x1, by, z0, z1 = best[1]

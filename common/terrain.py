@@ -44,7 +44,8 @@ class Terrain:
 
     def knn_graph(self, k: int = 5) -> np.ndarray:
         """(n, k) indices of each pile's k nearest other piles (3-D distance), nearest first."""
-        d = np.sum((self.piles[:, None, :] - self.piles[None, :, :]) ** 2, axis=-1)
+        sq = np.sum(self.piles**2, axis=1)
+        d = sq[:, None] + sq[None, :] - 2.0 * self.piles @ self.piles.T
         np.fill_diagonal(d, np.inf)
         idx = np.argpartition(d, k - 1, axis=1)[:, :k]
         order = np.argsort(np.take_along_axis(d, idx, axis=1), axis=1, kind="stable")
@@ -80,27 +81,28 @@ def stair_height(x: np.ndarray, cfg: TerrainConfig) -> np.ndarray:
     return np.floor(np.asarray(x) / cfg.stair_width) * cfg.stair_height
 
 
-def _scatter(rng: np.random.Generator, n: int, bounds, spacing: float, max_tries: int = 200) -> np.ndarray:
-    """Random sequential placement of n points in bounds with pairwise distance ≥ spacing (cell-hash check)."""
+def _scatter(rng: np.random.Generator, n: int, bounds, spacing: float, max_rounds: int = 200) -> np.ndarray:
+    """Random sequential placement of n points in bounds with pairwise distance ≥ spacing (cell-hash check).
+
+    Plain Python floats in the inner loop: it runs ~1,000 times per field and numpy's per-call cost dominates."""
     x0, x1, y0, y1 = bounds
-    cell = spacing
-    nx, ny = int(np.ceil((x1 - x0) / cell)) + 1, int(np.ceil((y1 - y0) / cell)) + 1
-    grid = -np.ones((nx, ny), dtype=np.int64)
-    pts = np.empty((n, 2))
-    count = 0
-    for _ in range(max_tries):
-        cand = rng.uniform((x0, y0), (x1, y1), size=(4 * n, 2))
-        for p in cand:
-            i, j = int((p[0] - x0) / cell), int((p[1] - y0) / cell)
-            near = grid[max(i - 1, 0) : i + 2, max(j - 1, 0) : j + 2]
-            near = near[near >= 0]
-            if near.size and np.min(np.sum((pts[near] - p) ** 2, axis=1)) < spacing**2:
+    cell, s2 = spacing, spacing * spacing
+    grid: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    pts: list[tuple[float, float]] = []
+    for _ in range(max_rounds):
+        for x, y in rng.uniform((x0, y0), (x1, y1), size=(2 * n, 2)).tolist():
+            i, j = int((x - x0) / cell), int((y - y0) / cell)
+            if any(
+                (x - u) ** 2 + (y - v) ** 2 < s2
+                for a in (i - 1, i, i + 1)
+                for b in (j - 1, j, j + 1)
+                for u, v in grid.get((a, b), ())
+            ):
                 continue
-            grid[i, j] = count
-            pts[count] = p
-            count += 1
-            if count == n:
-                return pts
+            grid.setdefault((i, j), []).append((x, y))
+            pts.append((x, y))
+            if len(pts) == n:
+                return np.array(pts)
     raise ValueError(f"cannot place {n} piles {spacing * 1e3:.0f} mm apart in the field; lower the spacing")
 
 

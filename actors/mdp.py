@@ -1,0 +1,259 @@
+"""The pile MDP of §3.2 in plain numpy, with the step split in two phases for asynchronous feasibility checks.
+
+    proposal = mdp.propose(state, action)          # the candidate s'_{t+1} and the TFM request
+    result   = tfm.check(proposal.request)         # in process, or on a remote worker, later
+    step     = mdp.commit(state, proposal, result) # s_{t+1}, r_t, terminated, truncated
+
+Both phases are pure functions of (state, action, result): a `State` is immutable and shares its episode's
+field, so a result arriving later from another process replays exactly. `PileMDP.step` composes them with an
+in-process checker; `actors.env.PileEnv` wraps the same core for TorchRL.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from common.config import EnvConfig
+from common.observation import HEIGHT_SCALE, KNN, LOCAL_SCALE
+from common.robot import TRIPODS, Hexapod, euler_to_matrix, plane_attitude
+from common.terrain import Terrain, make_terrain
+from common.transition import FeasibilityResult, Reason, TransitionRequest
+
+BOUNDARY = "boundary"
+REASON_CODES: tuple[str, ...] = ("ok", BOUNDARY) + tuple(r.value for r in Reason if r is not Reason.OK)
+"""Integer code of every step outcome, as written in the observation's "reason" entry."""
+MAX_RESETS = 1000
+
+
+@dataclass(frozen=True)
+class Episode:
+    """What is fixed for a whole episode: the field, its pile graph and padded observation arrays, the task."""
+
+    terrain: Terrain
+    field_id: int
+    target: np.ndarray  # (2,) centre of the target area
+    start: np.ndarray  # (2,) initial CoM xy, p_initial of eq. (5)
+    piles_obs: np.ndarray = field(repr=False)  # (P, 3) float32
+    pile_mask: np.ndarray = field(repr=False)  # (P,) bool
+    knn: np.ndarray = field(repr=False)  # (P, KNN) int64
+
+    @property
+    def start_target_dist(self) -> float:
+        return float(np.linalg.norm(self.target - self.start))
+
+
+@dataclass(frozen=True)
+class State:
+    episode: Episode
+    com: np.ndarray  # (3,) world
+    euler: np.ndarray  # (3,) roll, pitch, yaw
+    feet: np.ndarray  # (6, 3) last foothold of every leg; the stance tripod's rows are the contacts p^c
+    tripod: int  # c: 0 → legs 1, 3, 5 in stance
+    step: int = 0
+
+    @property
+    def stance_legs(self) -> np.ndarray:
+        return TRIPODS[self.tripod]
+
+    @property
+    def swing_legs(self) -> np.ndarray:
+        return TRIPODS[1 - self.tripod]
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """The undetermined next state s'_{t+1} and the request the TFM must decide (None: CoM left the field)."""
+
+    request: TransitionRequest | None
+    com: np.ndarray
+    euler: np.ndarray
+    swing_piles: np.ndarray  # (3,) pile indices chosen for the swing legs (-1 when request is None)
+
+
+@dataclass(frozen=True)
+class StepResult:
+    state: State
+    reward: float
+    terminated: bool
+    truncated: bool
+    accepted: bool
+    reason: str  # one of REASON_CODES
+    success: bool
+
+
+class PileMDP:
+    """Reset, propose, commit and observe for one pile environment. Holds no per-episode mutable state."""
+
+    def __init__(self, cfg: EnvConfig | None = None, robot: Hexapod | None = None):
+        self.cfg = cfg or EnvConfig()
+        if self.cfg.feasibility not in ("tfm", "kinematic"):
+            raise ValueError(f"feasibility must be 'tfm' or 'kinematic', got {self.cfg.feasibility!r}")
+        self.robot = robot or Hexapod(self.cfg.robot)
+        c = self.cfg
+        self.scale = np.array([c.max_dcom_xy, c.max_dcom_xy, c.max_dcom_z, c.max_datt, c.max_datt])
+
+    # ----- reset (§4.2) ----------------------------------------------------------------------------------------
+    def reset(self, seed: int) -> State:
+        """A new field, start and target drawn from `seed`; resampled until the initial stance is kinematic."""
+        rng = np.random.default_rng(seed)
+        c = self.cfg
+        terrain = make_terrain(c.kind, c.n_piles, int(rng.integers(2**31)), c.terrain)
+        if terrain.n > c.max_piles:
+            raise ValueError(f"field has {terrain.n} piles but max_piles is {c.max_piles}")
+        x0, x1, y0, y1 = terrain.bounds
+        m = c.start_margin
+        lo, hi = np.array([x0 + m, y0 + m]), np.array([x1 - m, y1 - m])
+        for _ in range(MAX_RESETS):
+            start, target = rng.uniform(lo, hi), rng.uniform(lo, hi)
+            pose = self._initial_pose(terrain, start)
+            if pose is not None and np.linalg.norm(target - pose[0][:2]) >= max(c.min_start_target, c.target_radius):
+                break
+        else:
+            raise RuntimeError(f"no kinematically valid start found in {MAX_RESETS} draws on {c.kind}")
+        com, euler, feet = pose
+        episode = self._episode(terrain, int(rng.integers(1, 2**62)), target, com[:2].copy())
+        return State(episode, com, euler, feet, tripod=0)
+
+    def _initial_pose(self, terrain: Terrain, start: np.ndarray):
+        """Stance feet on the piles nearest the box centres; attitude parallel to their plane; None if invalid."""
+        robot, legs = self.robot, TRIPODS[0]
+        near = terrain.piles[terrain.nearest(start, 1)[0], 2]
+        com = np.array([start[0], start[1], near - robot.box_center[0, 2]])
+        euler = np.zeros(3)
+        feet = np.zeros((6, 3))
+        for _ in range(2):  # feet → attitude → feet again at the tilted pose
+            centres = robot.box_center_world(np.arange(6), com, euler)
+            feet = terrain.piles[[terrain.nearest(p, 1)[0] for p in centres]]
+            euler = plane_attitude(feet[legs])
+            com = self._centre_stance(com, euler, feet[legs], legs)
+        if np.any(np.abs(robot.box_coords(legs, feet[legs], com, euler)) > 1.0):
+            return None
+        return com, euler, feet
+
+    def _centre_stance(self, com, euler, feet, legs) -> np.ndarray:
+        """Shift the CoM (least squares) so that the stance feet sit as near their box centres as they can.
+
+        Box coordinates are affine in the CoM at a fixed attitude: u(com + δ) = u(com) + J δ with
+        J_i = -R_leg_i Rᵀ / b, so one linear solve centres the stance. Without it the nearest piles leave the feet
+        near a box edge on average and the first step can hardly move."""
+        u = self.robot.box_coords(legs, feet, com, euler).ravel()
+        rt = euler_to_matrix(euler).T
+        jac = -np.concatenate([self.robot.leg_rot[i] @ rt / self.robot.box_half[:, None] for i in legs])
+        delta = np.linalg.lstsq(jac, -u, rcond=None)[0]
+        return com + delta
+
+    def _episode(self, terrain: Terrain, field_id: int, target, start) -> Episode:
+        c = self.cfg
+        half = 0.5 * (terrain.bounds[1] - terrain.bounds[0])
+        centre = np.array([0.5 * (terrain.bounds[0] + terrain.bounds[1]), 0.5 * (terrain.bounds[2] + terrain.bounds[3])])
+        piles = np.zeros((c.max_piles, 3), dtype=np.float32)
+        piles[: terrain.n, :2] = (terrain.piles[:, :2] - centre) / half
+        piles[: terrain.n, 2] = terrain.piles[:, 2] / HEIGHT_SCALE
+        mask = np.zeros(c.max_piles, dtype=bool)
+        mask[: terrain.n] = True
+        knn = np.tile(np.arange(c.max_piles)[:, None], (1, KNN))
+        knn[: terrain.n] = terrain.knn_graph(KNN)
+        return Episode(terrain, field_id, np.asarray(target, float), np.asarray(start, float), piles, mask, knn)
+
+    # ----- the two-phase step ----------------------------------------------------------------------------------
+    def propose(self, state: State, action) -> Proposal:
+        """Scale the action, move the body, pick the swing footholds by eq. (3)."""
+        a = np.clip(np.asarray(action, dtype=float).reshape(-1), -1.0, 1.0)
+        if a.shape != (8,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be 8 finite values, got {action!r}")
+        d = a[:5] * self.scale
+        com = state.com + d[:3]
+        euler = state.euler + np.array([d[3], d[4], 0.0])
+        terrain = state.episode.terrain
+        if not terrain.contains(com):
+            return Proposal(None, com, euler, np.full(3, -1))
+        swing = state.swing_legs
+        centres = self.robot.box_center_world(swing, com, euler)
+        n_p = self.cfg.n_candidates
+        picks = np.empty(3, dtype=np.int64)
+        for j in range(3):
+            cand = terrain.nearest(centres[j], n_p)
+            k = min(int(np.floor(len(cand) * (a[5 + j] + 1.0) / 2.0)), len(cand) - 1)
+            picks[j] = cand[k]
+        request = TransitionRequest(
+            com0=state.com, euler0=state.euler, com1=com, euler1=euler,
+            stance_feet=state.feet[state.stance_legs], swing_feet=terrain.piles[picks],
+            stance_tripod=state.tripod, duration=self.cfg.robot.step_duration,
+        )  # fmt: skip
+        return Proposal(request, com, euler, picks)
+
+    def commit(self, state: State, proposal: Proposal, result: FeasibilityResult | None) -> StepResult:
+        """Apply the verdict: feasible → s'_{t+1}, tripods swap; otherwise the state stays. Rewards eq. (4)–(5)."""
+        c = self.cfg
+        if proposal.request is None:
+            accepted, reason, penalty = False, BOUNDARY, c.reward_boundary
+        elif result is None:
+            raise ValueError("a proposal with a request needs a feasibility result")
+        elif result.feasible:
+            accepted, reason, penalty = True, "ok", 0.0
+        else:
+            reason = result.reason.value
+            kinematic = result.reason.kinematic or result.reason is Reason.INVALID_INPUT
+            accepted, penalty = False, (c.reward_kinematic if kinematic else c.reward_feasibility)
+        if accepted:
+            feet = state.feet.copy()
+            feet[state.swing_legs] = proposal.request.swing_feet
+            nxt = State(state.episode, proposal.com, proposal.euler, feet, 1 - state.tripod, state.step + 1)
+        else:
+            nxt = replace(state, step=state.step + 1)
+        success = self.reached(nxt)
+        reward = penalty + self.distance_reward(nxt) + (c.reward_goal if success else 0.0)
+        truncated = (not success) and nxt.step >= c.max_steps
+        return StepResult(nxt, float(reward), success, truncated, accepted, reason, success)
+
+    def step(self, state: State, action, checker) -> tuple[StepResult, Proposal, FeasibilityResult | None]:
+        """propose → checker(request) → commit, for in-process use."""
+        proposal = self.propose(state, action)
+        result = None if proposal.request is None else checker(proposal.request)
+        return self.commit(state, proposal, result), proposal, result
+
+    # ----- rewards and termination -----------------------------------------------------------------------------
+    def distance_reward(self, state: State) -> float:
+        """Eq. (5) on the horizontal plane: -|r_B - p_target|² / |p_initial - p_target|²."""
+        ep = state.episode
+        return -float(np.sum((state.com[:2] - ep.target) ** 2) / np.sum((ep.start - ep.target) ** 2))
+
+    def reached(self, state: State) -> bool:
+        return bool(np.linalg.norm(state.com[:2] - state.episode.target) <= self.cfg.target_radius)
+
+    # ----- observation (eq. 1) ---------------------------------------------------------------------------------
+    def observe(self, state: State) -> dict[str, np.ndarray]:
+        """The fixed-size observation of common/observation.py (episode arrays are shared, not copied)."""
+        ep, robot, c = state.episode, self.robot, self.cfg
+        terrain = ep.terrain
+        x0, x1, y0, y1 = terrain.bounds
+        half = 0.5 * (x1 - x0)
+        centre = np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)])
+        swing = state.swing_legs
+        centres = robot.box_center_world(swing, state.com, state.euler)
+        local_idx = np.stack([terrain.nearest(p, c.n_local) for p in centres])
+        yaw_rot = np.array([[np.cos(state.euler[2]), np.sin(state.euler[2])], [-np.sin(state.euler[2]), np.cos(state.euler[2])]])
+        rel = terrain.piles[local_idx] - centres[:, None, :]
+        rel[..., :2] = rel[..., :2] @ yaw_rot.T
+        stance = state.feet[state.stance_legs]
+        com_n = np.array([(state.com[0] - centre[0]) / half, (state.com[1] - centre[1]) / half, state.com[2] / HEIGHT_SCALE])
+        to_target = ep.target - state.com[:2]
+        proprio = np.concatenate([
+            com_n, state.euler, to_target / half, [np.linalg.norm(to_target) / ep.start_target_dist],
+            ((stance - state.com) / 0.3).ravel(),
+            robot.box_coords(state.stance_legs, stance, state.com, state.euler).ravel(),
+            [state.tripod],
+            np.array([state.com[0] - x0, x1 - state.com[0], state.com[1] - y0, y1 - state.com[1]]) / half,
+            [state.step / c.max_steps],
+        ])  # fmt: skip
+        return {
+            "piles": ep.piles_obs,
+            "pile_mask": ep.pile_mask,
+            "knn": ep.knn,
+            "field_id": np.array([ep.field_id], dtype=np.int64),
+            "local_idx": local_idx.astype(np.int64),
+            "local_rel": (rel / LOCAL_SCALE).astype(np.float32),
+            "proprio": proprio.astype(np.float32),
+        }

@@ -1,0 +1,44 @@
+"""Layout of the policy's observation (eq. 1), shared by the environment that writes it and the policy that reads it.
+
+Pile coordinates are normalised by the field: x, y relative to the field centre divided by half the field side,
+z divided by HEIGHT_SCALE. Every observation is fixed-size: piles are padded to `max_piles` with a mask.
+
+Keys and shapes (P = max_piles, L = n_local, batch dims in front):
+- "piles"      (P, 3) float32  normalised pile tops; padding rows are zero.
+- "pile_mask"  (P,)   bool     True for real piles.
+- "knn"        (P, 5) int64    the 5 nearest other piles of each pile (computed once per episode); padding rows
+                               point at themselves.
+- "field_id"   (1,)   int64    identifies the pile field; equal for all frames of an episode, so the learner can
+                               encode each distinct field once per minibatch.
+- "local_idx"  (3, L) int64    for each swing leg (order TRIPODS[1 - c]), the L piles nearest to its box centre
+                               at the current pose, nearest first.
+- "local_rel"  (3, L, 3) float32  those piles minus the box centre, in the yaw-aligned body frame, / LOCAL_SCALE.
+- "proprio"    (PROPRIO_DIM,) float32, the concatenation of PROPRIO_LAYOUT in order.
+"""
+
+from __future__ import annotations
+
+HEIGHT_SCALE = 0.1
+"""Metres per unit of normalised height."""
+LOCAL_SCALE = 0.1
+"""Metres per unit of `local_rel`."""
+KNN = 5
+"""Neighbourhood size of the pile graph (§3.4: the 5 closest points)."""
+
+PROPRIO_LAYOUT: tuple[tuple[str, int], ...] = (
+    ("com", 3),  # CoM, normalised like the piles
+    ("euler", 3),  # roll, pitch, yaw (rad)
+    ("to_target", 2),  # (p_target - r_B)_xy / (field side / 2)
+    ("target_dist", 1),  # |p_target - r_B|_xy / |p_init - p_target|_xy
+    ("stance_rel", 9),  # stance footholds - CoM, world frame, / 0.3 m
+    ("stance_box", 9),  # stance feet in their box coordinates at the current pose (inside iff all |.| ≤ 1)
+    ("tripod", 1),  # c of §3.2 (0: legs 1, 3, 5 in stance)
+    ("edge_dist", 4),  # CoM distance to the x_min, x_max, y_min, y_max field edges / (field side / 2)
+    ("time", 1),  # step / max_steps
+)
+PROPRIO_DIM = sum(n for _, n in PROPRIO_LAYOUT)
+
+ACTION_DIM = 8
+"""ΔCoM (3), Δroll, Δpitch, and one foothold selector per swing leg (3), all in (-1, 1)."""
+N_MOTION = 5
+"""The first N_MOTION action entries are the CoM/attitude part (head O1); the rest the selectors (head O2)."""

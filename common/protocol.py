@@ -1,0 +1,419 @@
+"""Every key expression and every message of the bus, in one place. Data only: dataclasses, key helpers and
+`encode` / `decode`.
+
+Keys live under a run prefix, `hexapod/<run>/...`, so two runs sharing one router never mix:
+
+    hexapod/<run>/worker/<wid>            queryable of one feasibility worker (one key per worker: Zenoh does
+                                          not load-balance, the dispatcher picks the worker)
+    hexapod/<run>/alive/worker/<wid>      liveliness token of that worker
+    hexapod/<run>/weights                 learner → actors, put of `Weights`
+    hexapod/<run>/weights/latest          learner's queryable answering the newest `Weights` (late joiners)
+    hexapod/<run>/rollouts/<actor>        actor → learner, put of `RolloutBatch` (congestion control BLOCK)
+    hexapod/<run>/metrics/<role>/<id>     any role, put of `Metrics` about once a second
+    hexapod/<run>/status/<role>/<id>      any role, put of `Status` on state changes
+
+A message on the wire is a msgpack map `{"type": <TYPE>, "v": SCHEMA_VERSION, <fields>...}` (see
+`common.codec`). `decode` checks the type is known (and expected), the version is equal, every field is
+present, no unknown field is, and each has the right type and shape; anything else raises `ProtocolError`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field, fields
+from typing import Any, Callable
+
+import numpy as np
+
+from common.codec import ProtocolError, packb, to_numpy, to_torch, unpackb
+from common.transition import FeasibilityResult, Reason, TransitionRequest
+
+__all__ = [
+    "SCHEMA_VERSION", "ProtocolError", "keys", "FeasibilityRequest", "FeasibilityReply", "ErrorReply", "Weights",
+    "RolloutBatch", "Metrics", "Status", "encode", "decode", "MESSAGE_TYPES",
+]
+
+SCHEMA_VERSION = 1
+"""Bumped whenever a message's fields change; peers with another version are rejected, not misread."""
+
+ROOT = "hexapod"
+
+_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def _name(what: str, value) -> str:
+    s = str(value)
+    if not _NAME.match(s):
+        raise ValueError(f"{what} {value!r} must be non-empty and use only letters, digits, '_', '.', '-'")
+    return s
+
+
+def _name_or_glob(what: str, value) -> str:
+    return value if value in ("*", "**") else _name(what, value)
+
+
+class keys:
+    """Key-expression builders. `run`, ids and roles are plain names (no '/', '*', '$', '?', '#')."""
+
+    @staticmethod
+    def prefix(run: str) -> str:
+        return f"{ROOT}/{_name('run', run)}"
+
+    @staticmethod
+    def worker(run: str, wid: str) -> str:
+        """Queryable key of worker `wid`."""
+        return f"{keys.prefix(run)}/worker/{_name('worker id', wid)}"
+
+    @staticmethod
+    def worker_liveliness(run: str, wid: str) -> str:
+        """Liveliness token key of worker `wid`."""
+        return f"{keys.prefix(run)}/alive/worker/{_name('worker id', wid)}"
+
+    @staticmethod
+    def workers_liveliness(run: str) -> str:
+        """Liveliness key expression matching every worker of the run."""
+        return f"{keys.prefix(run)}/alive/worker/*"
+
+    @staticmethod
+    def worker_id(liveliness_key) -> str:
+        """Worker id from a liveliness token key (the last chunk)."""
+        return str(liveliness_key).rsplit("/", 1)[-1]
+
+    @staticmethod
+    def weights(run: str) -> str:
+        return f"{keys.prefix(run)}/weights"
+
+    @staticmethod
+    def latest_weights(run: str) -> str:
+        return f"{keys.prefix(run)}/weights/latest"
+
+    @staticmethod
+    def rollouts(run: str, actor: str = "*") -> str:
+        """Put key of actor `actor`; the default "*" is the learner's subscription."""
+        return f"{keys.prefix(run)}/rollouts/{_name_or_glob('actor id', actor)}"
+
+    @staticmethod
+    def metrics(run: str, role: str = "*", id: str = "*") -> str:
+        """Put key of one process's metrics; with the default globs, the subscription to all of them."""
+        return f"{keys.prefix(run)}/metrics/{_name_or_glob('role', role)}/{_name_or_glob('id', id)}"
+
+    @staticmethod
+    def status(run: str, role: str = "*", id: str = "*") -> str:
+        return f"{keys.prefix(run)}/status/{_name_or_glob('role', role)}/{_name_or_glob('id', id)}"
+
+
+# ----- field checkers: value → None, or raise ProtocolError(field-relative message) --------------------------------
+Check = Callable[[Any], None]
+
+
+def _fail(msg: str):
+    raise ProtocolError(msg)
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _int(x):
+    _is_int(x) or _fail(f"expected int, got {type(x).__name__}")
+
+
+def _nonneg_int(x):
+    _int(x)
+    x >= 0 or _fail(f"expected int >= 0, got {x}")
+
+
+def _float(x):
+    (_is_int(x) or isinstance(x, float)) or _fail(f"expected float, got {type(x).__name__}")
+
+
+def _bool(x):
+    isinstance(x, bool) or _fail(f"expected bool, got {type(x).__name__}")
+
+
+def _str(x):
+    isinstance(x, str) or _fail(f"expected str, got {type(x).__name__}")
+
+
+def _rid(x):
+    (_is_int(x) or isinstance(x, str)) or _fail(f"expected int or str request id, got {type(x).__name__}")
+
+
+def _opt(check: Check) -> Check:
+    def c(x):
+        if x is not None:
+            check(x)
+
+    return c
+
+
+def _array(shape: tuple | None = None, kind: str = "biuf", ndim_min: int = 0) -> Check:
+    """An ndarray whose dtype kind is in `kind`, with `shape` (None entries are free) or at least `ndim_min` dims."""
+
+    def c(x):
+        isinstance(x, np.ndarray) or _fail(f"expected array, got {type(x).__name__}")
+        x.dtype.kind in kind or _fail(f"expected dtype kind in {kind!r}, got {x.dtype}")
+        if shape is not None:
+            ok = x.ndim == len(shape) and all(s is None or s == n for s, n in zip(shape, x.shape))
+            ok or _fail(f"expected shape {shape}, got {x.shape}")
+        x.ndim >= ndim_min or _fail(f"expected at least {ndim_min} dims, got shape {x.shape}")
+
+    return c
+
+
+def _dict_of(check: Check, nonempty: bool = False) -> Check:
+    def c(x):
+        isinstance(x, dict) or _fail(f"expected map, got {type(x).__name__}")
+        (x or not nonempty) or _fail("expected a non-empty map")
+        for k, v in x.items():
+            isinstance(k, str) or _fail(f"expected str keys, got {type(k).__name__}")
+            _at(k, check, v)
+
+    return c
+
+
+def _scalar(x):
+    (isinstance(x, (bool, int, float, str)) or x is None) or _fail(f"expected scalar, got {type(x).__name__}")
+
+
+def _record(spec: dict[str, Check]) -> Check:
+    """A map with exactly the keys of `spec`."""
+
+    def c(x):
+        isinstance(x, dict) or _fail(f"expected map, got {type(x).__name__}")
+        for k, check in spec.items():
+            k in x or _fail(f"missing field {k!r}")
+            _at(k, check, x[k])
+        extra = set(x) - set(spec)
+        extra and _fail(f"unknown fields {sorted(extra)}")
+
+    return c
+
+
+def _at(name: str, check: Check, value):
+    """Run a check and prefix its error with the field path."""
+    try:
+        check(value)
+    except ProtocolError as e:
+        raise ProtocolError(f"{name}: {e}") from None
+
+
+def _one_of(values) -> Check:
+    def c(x):
+        x in values or _fail(f"expected one of {sorted(values)}, got {x!r}")
+
+    return c
+
+
+_V3 = _array((3,), "iuf")
+_F33 = _array((3, 3), "iuf")
+TRANSITION_SPEC = {
+    "com0": _V3, "euler0": _V3, "com1": _V3, "euler1": _V3, "stance_feet": _F33, "swing_feet": _F33,
+    "stance_tripod": _one_of({0, 1}), "duration": _float,
+}
+"""Shape of `TransitionRequest.as_dict()` on the wire."""
+RESULT_SPEC = {
+    "feasible": _bool, "reason": lambda x: (_str(x), _one_of({r.value for r in Reason})(x)),
+    "solve_time": _float, "iterations": _int, "message": _str,
+}
+"""Shape of `FeasibilityResult.as_dict()` on the wire."""
+
+
+# ----- messages ------------------------------------------------------------------------------------------------------
+@dataclass
+class FeasibilityRequest:
+    """Actor → worker (payload of a `get` on `keys.worker`). Ask the TFM about one transition."""
+
+    TYPE = "feas_req"
+    SPEC = {"request_id": _rid, "transition": _record(TRANSITION_SPEC), "attempt": _nonneg_int}
+
+    request_id: int | str
+    """Caller's id; echoed in the reply so that retries and late duplicates can be matched."""
+    transition: dict
+    """`TransitionRequest.as_dict()`."""
+    attempt: int = 0
+    """0 for the first dispatch, +1 for each retry."""
+
+    @classmethod
+    def of(cls, request_id, request: TransitionRequest, attempt: int = 0) -> "FeasibilityRequest":
+        d = request.as_dict()
+        for k in ("com0", "euler0", "com1", "euler1", "stance_feet", "swing_feet"):
+            d[k] = np.asarray(d[k], dtype=np.float64)
+        return cls(request_id, d, attempt)
+
+    def transition_request(self) -> TransitionRequest:
+        return TransitionRequest.from_dict(self.transition)
+
+
+@dataclass
+class FeasibilityReply:
+    """Worker → actor (reply to a `FeasibilityRequest`)."""
+
+    TYPE = "feas_rep"
+    SPEC = {"request_id": _rid, "result": _record(RESULT_SPEC), "worker_id": _str}
+
+    request_id: int | str
+    result: dict
+    """`FeasibilityResult.as_dict()`."""
+    worker_id: str
+
+    @classmethod
+    def of(cls, request_id, result: FeasibilityResult, worker_id: str) -> "FeasibilityReply":
+        return cls(request_id, result.as_dict(), str(worker_id))
+
+    def feasibility_result(self) -> FeasibilityResult:
+        return FeasibilityResult.from_dict(self.result)
+
+
+@dataclass
+class ErrorReply:
+    """Worker → actor via `query.reply_err`: the request was not answered with a result."""
+
+    TYPE = "error"
+    CODES = ("malformed", "busy", "internal")
+    SPEC = {"request_id": _opt(_rid), "code": _one_of(set(CODES)), "message": _str, "worker_id": _str}
+
+    request_id: int | str | None
+    """None when the request was too malformed to read its id."""
+    code: str
+    """"malformed" (do not retry: the request itself is wrong), "busy" (retry elsewhere), "internal" (worker
+    bug; retry elsewhere)."""
+    message: str
+    worker_id: str
+
+
+@dataclass
+class Weights:
+    """Learner → actors on `keys.weights` (and `keys.latest_weights`): a flat state dict."""
+
+    TYPE = "weights"
+    SPEC = {"version": _nonneg_int, "state": _dict_of(_array(kind="biuf"), nonempty=True)}
+
+    version: int
+    """Learner's policy version (number of optimiser phases); stamped on every frame acted with it."""
+    state: dict
+    """name → array (numpy on encode or decode, torch when decoded with tensors="torch")."""
+
+
+def _check_rollout(m: "RolloutBatch"):
+    T = m.policy_version.shape[0]
+    for k, v in m.frames.items():
+        v.ndim >= 1 and v.shape[0] == T or _fail(f"frames.{k}: leading dim must be {T} frames, got {v.shape}")
+    m.field_index.shape == (T,) or _fail(f"field_index: expected shape ({T},), got {m.field_index.shape}")
+    F = {v.shape[0] for v in m.fields.values()}
+    len(F) == 1 or _fail(f"fields: arrays disagree on the number of fields {sorted(F)}")
+    (F,) = F
+    T == 0 or (m.field_index.min() >= 0 and m.field_index.max() < F) or _fail(f"field_index: out of [0, {F})")
+
+
+@dataclass
+class RolloutBatch:
+    """Actor → learner on `keys.rollouts(run, actor)`: T frames, and the pile fields of their episodes once.
+
+    Frame t was played on field `fields[...][field_index[t]]`, acting with `policy_version[t]`.
+    """
+
+    TYPE = "rollout"
+    SPEC = {
+        "actor_id": _str, "seq": _nonneg_int, "policy_version": _array((None,), "iu"),
+        "frames": _dict_of(_array(kind="biuf", ndim_min=1), nonempty=True),
+        "fields": _dict_of(_array(kind="biuf", ndim_min=1), nonempty=True),
+        "field_index": _array((None,), "iu"), "info": _dict_of(_scalar),
+    }
+    CHECK = _check_rollout
+
+    actor_id: str
+    seq: int
+    """Per-actor batch counter from 0; a gap means a lost batch."""
+    policy_version: np.ndarray
+    """(T,) int: learner version of the weights each frame was acted with."""
+    frames: dict
+    """name → (T, ...) array (obs, action, log-prob, reward, done, ...)."""
+    fields: dict
+    """name → (F, ...) array: the F distinct pile fields of these frames (e.g. padded piles and masks)."""
+    field_index: np.ndarray
+    """(T,) int in [0, F): which field each frame belongs to."""
+    info: dict = field(default_factory=dict)
+    """Free scalars (episode returns, env kind, ...)."""
+
+
+@dataclass
+class Metrics:
+    """Any role → `keys.metrics(run, role, id)`, about once a second."""
+
+    TYPE = "metrics"
+    SPEC = {"role": _str, "id": _str, "time": _float, "values": _dict_of(_scalar)}
+
+    role: str
+    id: str
+    time: float
+    """Wall clock (s since the epoch) of the measurement."""
+    values: dict
+    """name → scalar, SI units (seconds, not milliseconds)."""
+
+
+@dataclass
+class Status:
+    """Any role → `keys.status(run, role, id)` on state changes ("ready", "stopping", ...)."""
+
+    TYPE = "status"
+    SPEC = {"role": _str, "id": _str, "time": _float, "state": _str, "detail": _dict_of(_scalar)}
+
+    role: str
+    id: str
+    time: float
+    state: str
+    detail: dict = field(default_factory=dict)
+
+
+MESSAGE_TYPES = {c.TYPE: c for c in (FeasibilityRequest, FeasibilityReply, ErrorReply, Weights, RolloutBatch, Metrics, Status)}
+
+
+def _validate(cls, d: dict):
+    _record(cls.SPEC)(d)
+    msg = cls(**d)
+    extra = getattr(cls, "CHECK", None)
+    if extra is not None:
+        extra(msg)
+    return msg
+
+
+def encode(msg) -> bytes:
+    """Validate a message dataclass and encode it (torch tensors allowed wherever arrays are)."""
+    cls = type(msg)
+    if MESSAGE_TYPES.get(getattr(cls, "TYPE", None)) is not cls:
+        raise ProtocolError(f"not a message type: {cls.__name__}")
+    d = to_numpy({f.name: getattr(msg, f.name) for f in fields(msg)})
+    try:
+        _validate(cls, d)
+    except ProtocolError as e:
+        raise ProtocolError(f"cannot encode {cls.TYPE}: {e}") from None
+    return packb({"type": cls.TYPE, "v": SCHEMA_VERSION, **d})
+
+
+def decode(buf, expect=None, tensors: str = "numpy"):
+    """Decode and validate one message.
+
+    expect: a message class or tuple of them; another type raises ProtocolError. tensors: "numpy" or "torch".
+    """
+    d = unpackb(buf)
+    if not isinstance(d, dict):
+        raise ProtocolError(f"message must be a map, got {type(d).__name__}")
+    t, v = d.pop("type", None), d.pop("v", None)
+    cls = MESSAGE_TYPES.get(t) if isinstance(t, str) else None
+    if cls is None:
+        raise ProtocolError(f"unknown message type {t!r}")
+    if v != SCHEMA_VERSION:
+        raise ProtocolError(f"{t}: schema version {v!r}, this process speaks {SCHEMA_VERSION}")
+    if expect is not None:
+        allowed = expect if isinstance(expect, tuple) else (expect,)
+        if cls not in allowed:
+            raise ProtocolError(f"expected {'/'.join(c.TYPE for c in allowed)}, got {t}")
+    try:
+        msg = _validate(cls, d)
+    except ProtocolError as e:
+        raise ProtocolError(f"{t}: {e}") from None
+    if tensors == "torch":
+        for f in fields(msg):
+            setattr(msg, f.name, to_torch(getattr(msg, f.name)))
+    return msg

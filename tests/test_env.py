@@ -1,0 +1,209 @@
+"""The pile MDP and its TorchRL wrapper: rewards, foothold selection, transitions, resets, replay, specs."""
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from actors.env import PileEnv, make_env
+from actors.mdp import BOUNDARY, REASON_CODES, PileMDP, State
+from common.config import EnvConfig
+from common.robot import TRIPODS
+from common.terrain import Terrain
+from common.transition import FeasibilityResult, Reason
+
+CFG = EnvConfig()
+
+
+@pytest.fixture(scope="module")
+def mdp():
+    return PileMDP(CFG)
+
+
+def hand_state(mdp, target=(1.0, 0.6), start=(0.3, 0.6), com=(0.6, 0.6, 0.088), extra_piles=()):
+    """A flat field with one pile under every box centre at the level pose over `com`, plus `extra_piles`."""
+    com = np.array(com)
+    feet = mdp.robot.box_center_world(np.arange(6), com, np.zeros(3))
+    feet[:, 2] = 0.0
+    piles = np.vstack([feet, np.asarray(extra_piles, float).reshape(-1, 3)])
+    terrain = Terrain("E1", 0, piles, (0.0, 1.2, 0.0, 1.2))
+    ep = mdp._episode(terrain, 1, np.array(target), np.array(start))
+    return State(ep, com, np.zeros(3), feet, tripod=0)
+
+
+def ok():
+    return FeasibilityResult(True, Reason.OK)
+
+
+def test_distance_reward_is_eq5(mdp):
+    s = hand_state(mdp, target=(1.0, 0.6), start=(0.3, 0.6), com=(0.6, 0.7, 0.088))
+    expected = -((0.6 - 1.0) ** 2 + (0.7 - 0.6) ** 2) / ((0.3 - 1.0) ** 2 + 0.0)
+    assert mdp.distance_reward(s) == pytest.approx(expected, rel=1e-12)
+
+
+def test_penalties_by_reason(mdp):
+    s = hand_state(mdp)
+    p = mdp.propose(s, np.zeros(8))
+    r_d = mdp.distance_reward(s)
+    kin = mdp.commit(s, p, FeasibilityResult(False, Reason.KINEMATIC_END))
+    dyn = mdp.commit(s, p, FeasibilityResult(False, Reason.DYNAMICS))
+    assert kin.reward == pytest.approx(CFG.reward_kinematic + r_d)
+    assert dyn.reward == pytest.approx(CFG.reward_feasibility + r_d)
+    assert (kin.reason, dyn.reason) == ("kinematic_end", "dynamics")
+    assert not kin.accepted and not dyn.accepted
+
+
+def test_boundary_penalty_keeps_state(mdp):
+    s = hand_state(mdp, com=(1.19, 0.6, 0.088), start=(0.3, 0.6), target=(0.6, 0.3))
+    p = mdp.propose(s, np.array([1.0, 0, 0, 0, 0, 0, 0, 0]))
+    assert p.request is None
+    st = mdp.commit(s, p, None)
+    assert st.reason == BOUNDARY and not st.accepted
+    assert st.reward == pytest.approx(CFG.reward_boundary + mdp.distance_reward(s))
+    np.testing.assert_array_equal(st.state.com, s.com)
+
+
+def test_goal_terminates_with_goal_reward(mdp):
+    s = hand_state(mdp, target=(0.62, 0.6), start=(0.3, 0.6), com=(0.5, 0.6, 0.088))
+    p = mdp.propose(s, np.array([1.0, 0, 0, 0, 0, -1, -1, -1]))  # +40 mm: inside the 100 mm target area
+    st = mdp.commit(s, p, ok())
+    assert st.terminated and st.success and not st.truncated
+    assert st.reward == pytest.approx(CFG.reward_goal + mdp.distance_reward(st.state))
+
+
+def test_truncation_at_max_steps(mdp):
+    s = hand_state(mdp)
+    s = State(s.episode, s.com, s.euler, s.feet, 0, step=CFG.max_steps - 1)
+    st = mdp.commit(s, mdp.propose(s, np.zeros(8)), FeasibilityResult(False, Reason.DYNAMICS))
+    assert st.truncated and not st.terminated
+
+
+def test_foothold_selection_picks_kth_nearest(mdp):
+    """Around swing leg 2's box centre, piles at known distances 10, 20, ..., 60 mm: k picks ⌊n_p (k+1)/2⌋."""
+    com = np.array([0.6, 0.6, 0.088])
+    leg = TRIPODS[1][0]
+    centre = mdp.robot.box_center_world([leg], com, np.zeros(3))[0]
+    # Distances from the box centre: the foot pile itself (0 mm) then 10..60 mm along y.
+    extra = [[centre[0], centre[1] + 0.01 * (i + 1), 0.0] for i in range(6)]
+    s = hand_state(mdp, extra_piles=extra)
+    n_p = CFG.n_candidates
+    for k in (-1.0, -0.61, -0.2, 0.0, 0.39, 0.999, 1.0):
+        a = np.zeros(8)
+        a[5] = k
+        p = mdp.propose(s, a)
+        rank = min(int(np.floor(n_p * (k + 1) / 2)), n_p - 1)
+        expected = [leg] + list(range(6, 12))  # pile index of rank 0 (the foot pile), 1, 2, ...
+        assert p.swing_piles[0] == expected[rank], (k, rank)
+
+
+def test_feasible_step_swaps_tripods_and_moves_feet(mdp):
+    s = hand_state(mdp)
+    p = mdp.propose(s, np.array([0.5, 0, 0, 0, 0, -1, -1, -1]))
+    st = mdp.commit(s, p, ok())
+    n = st.state
+    assert st.accepted and n.tripod == 1 and n.step == 1
+    np.testing.assert_allclose(n.com, s.com + [0.5 * CFG.max_dcom_xy, 0, 0])
+    np.testing.assert_array_equal(n.feet[TRIPODS[1]], p.request.swing_feet)
+    np.testing.assert_array_equal(n.feet[TRIPODS[0]], s.feet[TRIPODS[0]])
+    # The next proposal asks the other tripod to swing.
+    assert mdp.propose(n, np.zeros(8)).request.stance_tripod == 1
+
+
+def test_infeasible_step_leaves_state_unchanged(mdp):
+    s = hand_state(mdp)
+    st = mdp.commit(s, mdp.propose(s, np.full(8, 0.7)), FeasibilityResult(False, Reason.DYNAMICS))
+    n = st.state
+    for f in ("com", "euler", "feet"):
+        np.testing.assert_array_equal(getattr(n, f), getattr(s, f))
+    assert n.tripod == s.tripod and n.episode is s.episode and n.step == s.step + 1
+
+
+@pytest.mark.parametrize("kind", ["E1", "E2", "E3", "E4"])
+def test_resets_valid(kind):
+    """1,000 seeded resets: every initial stance foot inside its box, start and target inside the field."""
+    m = PileMDP(EnvConfig(kind=kind, n_piles=400 if kind == "E2" else 600))
+    for seed in range(1000):
+        s = m.reset(seed)
+        legs = s.stance_legs
+        assert np.all(np.abs(m.robot.box_coords(legs, s.feet[legs], s.com, s.euler)) <= 1.0)
+        t = s.episode.terrain
+        assert t.contains(s.episode.target) and t.contains(s.com)
+        assert np.linalg.norm(s.episode.target - s.com[:2]) >= CFG.min_start_target - 1e-3
+        # Feet stand on piles.
+        assert np.all(np.min(np.abs(s.feet[legs][:, None] - t.piles[None]).sum(-1), axis=1) == 0)
+
+
+def test_observation_layout(mdp):
+    s = mdp.reset(5)
+    o = mdp.observe(s)
+    n = s.episode.terrain.n
+    assert o["pile_mask"].sum() == n and not o["piles"][n:].any()
+    assert np.all(o["knn"][:n] < n)
+    d = np.linalg.norm(s.episode.terrain.piles[o["local_idx"][0], :2] - mdp.robot.box_center_world(s.swing_legs[:1], s.com, s.euler)[0, :2], axis=1)
+    assert np.all(np.diff(d) >= 0)
+
+
+def test_same_seed_same_actions_same_trajectory():
+    actions = torch.as_tensor(np.random.default_rng(0).uniform(-1, 1, (40, 8)), dtype=torch.float32)
+
+    def run(seed):
+        env = make_env("E2", 500, seed=seed, feasibility="tfm")
+        td = env.reset()
+        out = []
+        for a in actions:
+            td["action"] = a
+            td = env.step(td)
+            out.append((td["next", "proprio"].clone(), td["next", "reward"].item(), td["next", "reason"].item()))
+            td = env.step_mdp(td) if not td["next", "done"].item() else env.reset()
+        return out
+
+    a, b, c = run(3), run(3), run(4)
+    assert all(torch.equal(x[0], y[0]) and x[1:] == y[1:] for x, y in zip(a, b))
+    assert not all(torch.equal(x[0], y[0]) for x, y in zip(a, c))
+
+
+def test_propose_commit_replay_matches_step():
+    """A stored verdict replayed through propose/commit gives the same next state as the env's own _step."""
+    env = make_env("E1", 600, seed=1, feasibility="tfm")
+    env.reset()
+    rng = np.random.default_rng(2)
+    accepted = 0
+    for _ in range(30):
+        s0 = env.state
+        a = rng.uniform(-1, 1, 8)
+        a[5:] = -1  # nearest piles: some steps are accepted
+        a[:5] *= 0.3
+        a = a.astype(np.float32)  # what the env receives through its float32 action spec
+        prop = env.mdp.propose(s0, a)
+        stored = None if prop.request is None else env.checker(prop.request)
+        td = env.step(_action_td(env, a))
+        replay = env.mdp.commit(s0, env.mdp.propose(s0, a), stored)
+        for f in ("com", "euler", "feet"):
+            np.testing.assert_array_equal(getattr(replay.state, f), getattr(env.state, f))
+        assert td["next", "reward"].item() == pytest.approx(replay.reward, abs=1e-6)
+        accepted += replay.accepted
+        if replay.terminated or replay.truncated:
+            env.reset()
+    assert accepted > 0
+
+
+def _action_td(env, a):
+    td = env.observation_spec.zero()
+    td["action"] = torch.as_tensor(a, dtype=torch.float32)
+    return td
+
+
+@pytest.mark.parametrize("kind", ["E1", "E2", "E3", "E4"])
+def test_check_env_specs(kind):
+    check_env_specs(make_env(kind, 600, seed=0, feasibility="tfm"))
+
+
+def test_reason_codes_cover_all_reasons():
+    assert set(REASON_CODES) == {r.value for r in Reason} | {BOUNDARY}
+
+
+def test_bad_action_is_rejected(mdp):
+    with pytest.raises(ValueError, match="8 finite"):
+        mdp.propose(hand_state(mdp), np.full(8, np.nan))
+    with pytest.raises(ValueError, match="feasibility"):
+        make_env("E1", feasibility="magic")
