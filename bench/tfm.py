@@ -1,0 +1,181 @@
+"""Cost and accuracy of the transition feasibility model on transitions the pile MDP actually proposes.
+
+    python -m bench.tfm --n 300 --seed 0
+
+Walks PileMDP episodes on E1, E2 and E3 (600 piles) with seeded random actions, times `TFM.check` (fast mode)
+on every proposed transition, re-decides each with the reference mode, and commits the fast verdict so the
+walk moves on after feasible steps (states are not all initial). Prints a human summary and, on the last line,
+one JSON object.
+
+Action distribution. Uniform actions in (−1, 1)⁸ almost never pass the endpoint boxes (a full-scale action moves
+the CoM further than the stance boxes' radial half-size allows, and a uniform selector often picks a pile outside
+the swing box), so they would time only the numpy pre-check. The bench therefore draws the motion
+part (ΔCoM, Δroll, Δpitch) as a uniform direction times a log-uniform amplitude in [--min-amplitude, 1], and
+with probability --select-in-box per swing leg picks a candidate pile that lies in the leg's box (as a trained
+policy would), otherwise a uniform selector. Both are found through `PileMDP.propose` only.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # before numpy is imported: one core per solver process
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from actors.mdp import PileMDP  # noqa: E402
+from common.config import EnvConfig, RobotConfig  # noqa: E402
+from common.transition import Reason  # noqa: E402
+from feasibility_workers.tfm import TFM  # noqa: E402
+
+KINDS = ("E1", "E2", "E3")
+
+
+def selector_value(k: int, n_candidates: int) -> float:
+    """The action value that makes PileMDP.propose pick candidate k (the middle of k's interval)."""
+    return -1.0 + (2.0 * k + 1.0) / n_candidates
+
+
+def in_box_candidates(mdp: PileMDP, state, action: np.ndarray) -> list[list[int]]:
+    """Per swing leg, the candidate indices whose pile lies inside the leg's box at the proposed pose."""
+    n_c = mdp.cfg.n_candidates
+    legs = state.swing_legs
+    good: list[list[int]] = [[], [], []]
+    for k in range(n_c):
+        a = action.copy()
+        a[5:] = selector_value(k, n_c)
+        prop = mdp.propose(state, a)
+        if prop.request is None:
+            return good
+        coords = mdp.robot.box_coords(legs, prop.request.swing_feet, prop.com, prop.euler)
+        for j in range(3):
+            if np.all(np.abs(coords[j]) <= 1.0):
+                good[j].append(k)
+    return good
+
+
+def draw_action(rng: np.random.Generator, mdp: PileMDP, state, min_amplitude: float, p_in_box: float) -> np.ndarray:
+    direction = rng.uniform(-1.0, 1.0, 5)
+    amplitude = float(np.exp(rng.uniform(np.log(min_amplitude), 0.0)))
+    action = np.concatenate([amplitude * direction, rng.uniform(-1.0, 1.0, 3)])
+    if p_in_box > 0:
+        good = in_box_candidates(mdp, state, action)
+        n_c = mdp.cfg.n_candidates
+        for j in range(3):
+            if good[j] and rng.random() < p_in_box:
+                action[5 + j] = selector_value(int(rng.choice(good[j])), n_c)
+    return action
+
+
+def walk(kind: str, n: int, seed: int, fast: TFM, reference: TFM, args) -> list[dict]:
+    """n checked transitions on terrain `kind`; episodes restart on success, truncation or leaving the field."""
+    robot_cfg = RobotConfig() if args.duration is None else RobotConfig(step_duration=args.duration)
+    mdp = PileMDP(EnvConfig(kind=kind, n_piles=600, robot=robot_cfg))
+    rng = np.random.default_rng([seed, KINDS.index(kind)])
+    state = mdp.reset(int(rng.integers(2**31)))
+    rows = []
+    while len(rows) < n:
+        action = draw_action(rng, mdp, state, args.min_amplitude, args.select_in_box)
+        prop = mdp.propose(state, action)
+        if prop.request is None:  # the CoM left the field: nothing to check
+            state = mdp.reset(int(rng.integers(2**31)))
+            continue
+        t0 = time.perf_counter()
+        res = fast.check(prop.request)
+        wall = time.perf_counter() - t0
+        ref = reference.check(prop.request)
+        rows.append({
+            "kind": kind, "ms": wall * 1e3, "reason": res.reason, "feasible": res.feasible,
+            "iterations": res.iterations, "ref_feasible": ref.feasible, "ref_reason": ref.reason,
+            "step": state.step, "duration": prop.request.duration,
+        })  # fmt: skip
+        step = mdp.commit(state, prop, res)
+        state = step.state
+        if step.terminated or step.truncated:
+            state = mdp.reset(int(rng.integers(2**31)))
+    return rows
+
+
+def percentile(values, q) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def summarise(rows: list[dict], build_s: float) -> dict:
+    ms = np.array([r["ms"] for r in rows])
+    nlp = np.array([r["reason"] in (Reason.OK, Reason.DYNAMICS, Reason.TIME_LIMIT) for r in rows])  # reached the NLP
+    feas = np.array([r["feasible"] for r in rows])
+    ref = np.array([r["ref_feasible"] for r in rows])
+    pre = ~nlp
+    return {
+        "n": len(rows),
+        "median_ms": float(np.median(ms)),
+        "p95_ms": percentile(ms, 95),
+        "nlp_n": int(nlp.sum()),
+        "nlp_median_ms": percentile(ms[nlp], 50),
+        "nlp_p95_ms": percentile(ms[nlp], 95),
+        "nlp_feasible_median_ms": percentile(ms[nlp & feas], 50),
+        "nlp_infeasible_median_ms": percentile(ms[nlp & ~feas], 50),
+        "pre_check_median_ms": percentile(ms[pre], 50),
+        "pre_check_share": float(pre.mean()),
+        "nlp_reject_share": float((nlp & ~feas).sum() / max(nlp.sum(), 1)),
+        "time_limit": int(sum(r["reason"] is Reason.TIME_LIMIT for r in rows)),
+        "feasible_share": float(feas.mean()),
+        "agreement": float(np.mean(feas == ref)),
+        "nlp_agreement": float(np.mean(feas[nlp] == ref[nlp])) if nlp.any() else float("nan"),
+        "false_feasible": int(np.sum(feas & ~ref)),
+        "false_infeasible": int(np.sum(~feas & ref)),
+        "mean_state_step": float(np.mean([r["step"] for r in rows])),
+        "build_s": build_s,
+        "duration_s": float(rows[0]["duration"]) if rows else None,
+    }
+
+
+def print_human(rows: list[dict], s: dict) -> None:
+    print(f"TFM fast mode on {s['n']} MDP transitions (E1/E2/E3, 600 piles, T = {s['duration_s']} s); "
+          "reference mode re-decides each.")
+    for kind in KINDS:
+        sub = [r for r in rows if r["kind"] == kind]
+        counts: dict[str, int] = {}
+        for r in sub:
+            counts[r["reason"].value] = counts.get(r["reason"].value, 0) + 1
+        print(f"  {kind}: {len(sub)} checks, reasons {dict(sorted(counts.items()))}")
+    print(f"  all checks: median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms")
+    print(f"  endpoint check resolved {100 * s['pre_check_share']:.1f} % (median {s['pre_check_median_ms']:.3f} ms)")
+    print(f"  NLP reached {s['nlp_n']}: median {s['nlp_median_ms']:.1f} ms, p95 {s['nlp_p95_ms']:.1f} ms "
+          f"(feasible {s['nlp_feasible_median_ms']:.1f} ms, infeasible {s['nlp_infeasible_median_ms']:.1f} ms); "
+          f"rejected {100 * s['nlp_reject_share']:.1f} % of the kinematically valid, {s['time_limit']} by time limit")
+    print(f"  vs reference: agreement {100 * s['agreement']:.1f} % (NLP cases {100 * s['nlp_agreement']:.1f} %), "
+          f"false feasible {s['false_feasible']}, false infeasible {s['false_infeasible']}")
+    print(f"  build {s['build_s']:.2f} s; mean episode step of the checked states {s['mean_state_step']:.1f}")
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=300, help="transitions in total, split over E1, E2, E3")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--min-amplitude", type=float, default=0.03,
+                    help="lower end of the log-uniform amplitude of the motion action dims (upper end 1)")
+    ap.add_argument("--select-in-box", type=float, default=0.5,
+                    help="probability per swing leg of choosing a candidate pile inside its box")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="step duration T (s) proposed by the MDP; default RobotConfig.step_duration")
+    args = ap.parse_args(argv)
+    fast = TFM(mode="fast")
+    reference = TFM(mode="reference")
+    rows = []
+    for i, kind in enumerate(KINDS):
+        rows += walk(kind, args.n // len(KINDS) + (i < args.n % len(KINDS)), args.seed, fast, reference, args)
+    s = summarise(rows, fast.build_s)
+    print_human(rows, s)
+    print(json.dumps({k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in s.items()}))
+    return s
+
+
+if __name__ == "__main__":
+    main()

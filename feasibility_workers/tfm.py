@@ -1,0 +1,437 @@
+"""Transition feasibility model (§3.3): is one tripod transition physically possible?
+
+A request is decided in three stages, cheapest first:
+
+1. `validate`: malformed or absurd inputs (NaN, wrong shapes, positions far off the field) are rejected as
+   INVALID_INPUT and never reach the solver.
+2. `endpoint_check` (numpy, ~0.1 ms): the kinematic boxes of eq. (7) at t = 0 and t = T. This is also the
+   paper's "kinematic model" baseline (the policy trained without the TFM).
+3. The NLP: direct multiple shooting of the single-rigid-body dynamics (eqs. 8–10) with explicit Euler over N
+   intervals, stance boxes along the horizon (eq. 7), unilateral forces (eq. 11) and linearised friction cones
+   (eq. 12), minimising Σ dt |f|² (eq. 6). It is built once per `TFM` and solved with new parameters per call.
+
+Units inside the NLP ("scaled units", the units of `check_tol`): forces are u = f / (m g) (dimensionless); the
+dynamics rows are the Euler defects x_{k+1} − x_k − dt F(x_k, u_k) in the state's SI units (m, m/s, rad, rad/s);
+box rows are box-normalised coordinates (inside iff |·| ≤ 1); friction rows are in units of m g.
+
+This module does not touch thread settings: worker processes set OMP/OPENBLAS/MKL threads before importing it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import casadi as ca
+import numpy as np
+
+from common.config import RobotConfig, TerrainConfig, TFMConfig
+from common.robot import TRIPODS, Hexapod
+from common.transition import FeasibilityResult, Reason, TransitionRequest
+
+NX = 12
+"""State x = (r (3), v (3), θ = (roll, pitch, yaw) (3), ω body-frame angular velocity (3))."""
+NU = 9
+"""Controls per interval: the forces of the three stance legs, scaled by m g."""
+
+DEFAULT_FIELD = (0.0, TerrainConfig().field_size, 0.0, TerrainConfig().field_size)
+"""(x_min, x_max, y_min, y_max) of the pile field used by `validate` unless told otherwise."""
+
+_TIME_LIMIT_STATUSES = ("Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
+_SUCCESS_STATUS = "Solve_Succeeded"
+_ACCEPTABLE_STATUS = "Solved_To_Acceptable_Level"
+
+
+# ----- stage 1: input validation ---------------------------------------------------------------------------------
+def validate(
+    request: TransitionRequest, field_bounds=DEFAULT_FIELD, margin: float = TFMConfig().field_margin
+) -> FeasibilityResult | None:
+    """INVALID_INPUT result describing the first problem found, or None if the request is well formed.
+
+    Checked: array shapes, finiteness, stance tripod in {0, 1}, duration > 0, and every CoM / foot position
+    within `margin` of the field rectangle `field_bounds` (x_min, x_max, y_min, y_max). Far-off positions are a
+    caller bug (a frame or unit mix-up), not a transition the robot could attempt.
+    """
+    shapes = {"com0": (3,), "euler0": (3,), "com1": (3,), "euler1": (3,), "stance_feet": (3, 3), "swing_feet": (3, 3)}
+    arrays = {}
+    for name, shape in shapes.items():
+        try:
+            a = np.asarray(getattr(request, name), dtype=float)
+        except (TypeError, ValueError) as exc:
+            return _invalid(f"{name} is not numeric: {exc}")
+        if a.shape != shape:
+            return _invalid(f"{name} has shape {a.shape}, expected {shape}")
+        if not np.all(np.isfinite(a)):
+            return _invalid(f"{name} contains NaN or inf: {a.tolist()}")
+        arrays[name] = a
+    c = request.stance_tripod
+    if isinstance(c, (bool, np.bool_)) or not isinstance(c, (int, np.integer)) or int(c) not in (0, 1):
+        return _invalid(f"stance_tripod must be 0 or 1, got {c!r}")
+    try:
+        duration = float(request.duration)
+    except (TypeError, ValueError):
+        return _invalid(f"duration is not a number: {request.duration!r}")
+    if not math.isfinite(duration) or duration <= 0.0:
+        return _invalid(f"duration must be finite and > 0 s, got {duration!r}")
+    x0, x1, y0, y1 = field_bounds
+    for name in ("com0", "com1", "stance_feet", "swing_feet"):
+        xy = arrays[name].reshape(-1, 3)[:, :2]
+        out = np.maximum.reduce([x0 - xy[:, 0], xy[:, 0] - x1, y0 - xy[:, 1], xy[:, 1] - y1])
+        if np.max(out) > margin:
+            i = int(np.argmax(out))
+            return _invalid(
+                f"{name}{'' if name.startswith('com') else f'[{i}]'} at xy = {xy[i].round(3).tolist()} m is "
+                f"{out[i]:.3f} m outside the field {tuple(field_bounds)} (allowed margin {margin} m)"
+            )
+    return None
+
+
+def _invalid(message: str) -> FeasibilityResult:
+    return FeasibilityResult(False, Reason.INVALID_INPUT, message=message)
+
+
+# ----- stage 2: endpoint kinematics (numpy) ----------------------------------------------------------------------
+def _outside(coords: np.ndarray) -> bool:
+    return bool(np.any(np.abs(coords) > 1.0))
+
+
+def endpoint_check(robot: Hexapod, request: TransitionRequest) -> Reason | None:
+    """The kinematic rows that depend only on the request: eq. (7) for the stance feet at t = 0 and t = T, and
+    for the swing targets at t = T. Returns the first failing reason, or None if all hold.
+
+    These rows are constant for the NLP, so they are decided here and kept out of it (a constant infeasible row
+    would only make Ipopt spend its iterations proving what numpy sees in microseconds).
+    """
+    c = int(request.stance_tripod)
+    stance, swing = TRIPODS[c], TRIPODS[1 - c]
+    if _outside(robot.box_coords(stance, request.stance_feet, request.com0, request.euler0)):
+        return Reason.KINEMATIC_START
+    if _outside(robot.box_coords(stance, request.stance_feet, request.com1, request.euler1)):
+        return Reason.KINEMATIC_END
+    if _outside(robot.box_coords(swing, request.swing_feet, request.com1, request.euler1)):
+        return Reason.SWING_UNREACHABLE
+    return None
+
+
+# ----- the model, written once for CasADi SX and once for numpy --------------------------------------------------
+def euler_rate_inverse(theta, lib=np):
+    """E(θ)⁻¹, mapping body angular velocity ω to ZYX Euler rates θ̇ (roll, pitch, yaw).
+
+    ω = E θ̇ with E = [[1, 0, −sθ], [0, cφ, sφ cθ], [0, −sφ, cφ cθ]] (the matrix of the paper's eq. 10, which
+    maps Euler rates to ω, not the other way); its inverse is written out so the NLP has no symbolic solve.
+    Singular at pitch = ±90°, far outside any pose the boxes admit.
+    """
+    phi, th = theta[0], theta[1]
+    sp, cp, tt, ct = lib.sin(phi), lib.cos(phi), lib.tan(th), lib.cos(th)
+    rows = [[1, sp * tt, cp * tt], [0, cp, -sp], [0, sp / ct, cp / ct]]
+    if lib is np:
+        return np.array(rows, dtype=float)
+    return ca.vertcat(*[ca.horzcat(*r) for r in rows])
+
+
+def _rot_sx(theta) -> ca.SX:
+    """Body→world rotation R_z(yaw) R_y(pitch) R_x(roll), the same matrix as `common.robot.euler_to_matrix`."""
+    r, p, y = theta[0], theta[1], theta[2]
+    cr, sr, cp, sp, cy, sy = ca.cos(r), ca.sin(r), ca.cos(p), ca.sin(p), ca.cos(y), ca.sin(y)
+    return ca.vertcat(
+        ca.horzcat(cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
+        ca.horzcat(sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
+        ca.horzcat(-sp, cp * sr, cp * cr),
+    )
+
+
+def _rot_np(theta: np.ndarray) -> np.ndarray:
+    """Body→world rotations for a batch of Euler angles (..., 3) → (..., 3, 3); as `euler_to_matrix`."""
+    r, p, y = theta[..., 0], theta[..., 1], theta[..., 2]
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1),
+    ], -2)
+
+
+def srbd_rhs_np(robot: Hexapod, x: np.ndarray, u: np.ndarray, feet: np.ndarray) -> np.ndarray:
+    """ẋ of the single rigid body (eqs. 8–10), numpy, batched: states x (..., 12), scaled forces u (..., 3, 3)
+    at the stance feet (3, 3) → (..., 12)."""
+    cfg = robot.cfg
+    r, v, th, w = x[..., 0:3], x[..., 3:6], x[..., 6:9], x[..., 9:12]
+    inertia = np.asarray(cfg.inertia)
+    f = cfg.mass * cfg.gravity * u
+    acc = f.sum(axis=-2) / cfg.mass + np.array([0.0, 0.0, -cfg.gravity])
+    torque_world = np.cross(feet - r[..., None, :], f).sum(axis=-2)
+    torque_body = np.einsum("...ba,...b->...a", _rot_np(th), torque_world)  # Rᵀ τ
+    w_dot = (torque_body - np.cross(w, inertia * w)) / inertia
+    phi, pitch = th[..., 0], th[..., 1]
+    sp, cp, tt, ct = np.sin(phi), np.cos(phi), np.tan(pitch), np.cos(pitch)
+    w1, w2, w3 = w[..., 0], w[..., 1], w[..., 2]
+    th_dot = np.stack([w1 + sp * tt * w2 + cp * tt * w3, cp * w2 - sp * w3, (sp * w2 + cp * w3) / ct], -1)  # E⁻¹ ω
+    return np.concatenate([v, acc, th_dot, w_dot], axis=-1)
+
+
+def _rest_states(request: TransitionRequest) -> tuple[np.ndarray, np.ndarray]:
+    """x_0 and x_N of a request: its start and target poses at rest (§3.2: zero linear and angular velocity)."""
+    zero = np.zeros(3)
+    x0 = np.concatenate([np.asarray(request.com0, float), zero, np.asarray(request.euler0, float), zero])
+    xT = np.concatenate([np.asarray(request.com1, float), zero, np.asarray(request.euler1, float), zero])
+    return x0, xT
+
+
+class _Layout:
+    """Index bookkeeping of the decision vector z = (x_1..x_{N−1}, u_0..u_{N−1}) and parameters p."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.n_states = (n - 1) * NX
+        self.nz = self.n_states + n * NU
+        # p = (x0 (12), xT (12), stance feet (9), T, μ, box centres (9, body frame), leg rotations (27))
+        self.p_x0, self.p_xT, self.p_feet = slice(0, 12), slice(12, 24), slice(24, 33)
+        self.p_T, self.p_mu = 33, 34
+        self.p_centers, self.p_rots = slice(35, 44), slice(44, 71)
+        self.np = 71
+
+    def states(self, z):
+        return z[: self.n_states]
+
+    def forces(self, z):
+        return z[self.n_states :]
+
+
+# ----- stage 3: the NLP ------------------------------------------------------------------------------------------
+class TFM:
+    """The transition feasibility model. Build once per process (the build is `build_s` seconds); `check` then
+    costs a numpy pre-check plus, for kinematically valid requests, one Ipopt solve.
+
+    CLASSIFICATION RULE. A request is feasible iff
+      (a) it is valid and the endpoint check passes (stance boxes at 0 and T, swing boxes at T), AND
+      (b) Ipopt's return_status is exactly "Solve_Succeeded" (not "Solved_To_Acceptable_Level": `stats["success"]`
+          is also true for that exit, which STACK.md found wrong in tests), AND
+      (c) an independent numpy re-evaluation of every constraint at the returned point (`constraint_violation`:
+          dynamics defects, stance boxes at every node, f_z ≥ 0, friction cones) shows a maximum violation
+          ≤ tfm_cfg.check_tol in scaled units.
+    Otherwise it is infeasible with reason INVALID_INPUT / KINEMATIC_* for (a), TIME_LIMIT if Ipopt hit its wall
+    or CPU time cap, and DYNAMICS for everything else (including "Solve_Succeeded" with a violated re-check).
+    A solve that fails to converge within max_iter is therefore "infeasible": the fast mode is allowed to be
+    conservative, never optimistic.
+
+    mode "fast": the training settings (max_iter, tol, max_wall_time from TFMConfig). mode "reference": a tight
+    solve (reference_tol, reference_max_iter, no practical time cap) used only to validate the fast mode. Its
+    rule differs in one point: "Solved_To_Acceptable_Level" also counts for (b). At reference_tol = 1e-10 MUMPS
+    sometimes cannot reach the tolerance and Ipopt stops after 15 iterations at the acceptable level (KKT error
+    ≤ 1e-6) on a point that (c) certifies as feasible; treating that as infeasible made the reference, not the
+    fast mode, wrong (seen once in 200 boundary cases). Feasibility is what (c) certifies; optimality is not
+    asked for.
+    """
+
+    def __init__(self, robot_cfg: RobotConfig | None = None, tfm_cfg: TFMConfig | None = None, mode: str = "fast",
+                 field_bounds=DEFAULT_FIELD):
+        if mode not in ("fast", "reference"):
+            raise ValueError(f"mode must be 'fast' or 'reference', got {mode!r}")
+        t0 = time.perf_counter()
+        self.robot = Hexapod(robot_cfg)
+        self.cfg = tfm_cfg or TFMConfig()
+        self.mode = mode
+        self.field_bounds = tuple(field_bounds)
+        self.layout = _Layout(self.cfg.n_intervals)
+        self._success = (_SUCCESS_STATUS,) if mode == "fast" else (_SUCCESS_STATUS, _ACCEPTABLE_STATUS)
+        self._lbg, self._ubg, self._lbz, self._ubz = None, None, None, None
+        self._solver, self._g_fun = self._build()
+        self.build_s = time.perf_counter() - t0
+
+    # ----- construction -------------------------------------------------------------------------------------
+    def _build(self):
+        """The parametric NLP, as SX with expand=True (STACK.md: 2–3× faster than MX)."""
+        cfg, L, n = self.robot.cfg, self.layout, self.cfg.n_intervals
+        z = ca.SX.sym("z", L.nz)
+        p = ca.SX.sym("p", L.np)
+        x0, xT, T, mu = p[L.p_x0], p[L.p_xT], p[L.p_T], p[L.p_mu]
+        feet = ca.reshape(p[L.p_feet], 3, 3).T  # row i = foot i (reshape is column-major)
+        centers = ca.reshape(p[L.p_centers], 3, 3).T
+        rots = [ca.reshape(p[L.p_rots][9 * i : 9 * i + 9], 3, 3).T for i in range(3)]
+        dt = T / n
+        xs = [x0] + [L.states(z)[NX * k : NX * (k + 1)] for k in range(n - 1)] + [xT]
+        us = [L.forces(z)[NU * k : NU * (k + 1)] for k in range(n)]
+
+        g_dyn, g_box, g_fric = [], [], []
+        for k in range(n):
+            g_dyn.append(xs[k + 1] - xs[k] - dt * self._rhs_sx(xs[k], us[k], feet))
+            for i in range(3):
+                ux, uy, uz = us[k][3 * i], us[k][3 * i + 1], us[k][3 * i + 2]
+                g_fric += [ux - mu * uz, -ux - mu * uz, uy - mu * uz, -uy - mu * uz]
+        for k in range(1, n):  # nodes 0 and N are parameters: checked by endpoint_check
+            g_box.append(self._box_sx(xs[k], feet, centers, rots))
+        g = ca.vertcat(*g_dyn, *g_box, *g_fric)
+        n_dyn, n_box, n_fric = NX * n, 9 * (n - 1), 12 * n
+        self._lbg = np.concatenate([np.zeros(n_dyn), -np.ones(n_box), np.full(n_fric, -np.inf)])
+        self._ubg = np.concatenate([np.zeros(n_dyn), np.ones(n_box), np.zeros(n_fric)])
+        # f_z ≥ 0 (eq. 11; pile tops are horizontal, n = e_z) as simple bounds on the z components.
+        self._lbz = np.full(L.nz, -np.inf)
+        self._lbz[L.n_states + 2 :: 3] = 0.0
+        self._ubz = np.full(L.nz, np.inf)
+
+        objective = dt * ca.sumsqr(L.forces(z))  # eq. (6) divided by the constant (m g)²
+        opts = {
+            "expand": True,
+            "print_time": False,
+            "error_on_fail": False,
+            "ipopt": self._ipopt_options(),
+        }
+        solver = ca.nlpsol("tfm", "ipopt", {"x": z, "p": p, "f": objective, "g": g}, opts)
+        g_fun = ca.Function("tfm_g", [z, p], [g])
+        return solver, g_fun
+
+    def _ipopt_options(self) -> dict:
+        c = self.cfg
+        base = {"print_level": 0, "sb": "yes", "linear_solver": "mumps", "mu_strategy": "monotone"}
+        if self.mode == "fast":
+            return base | {"max_iter": c.max_iter, "tol": c.tol, "max_wall_time": c.max_wall_time}
+        return base | {"max_iter": c.reference_max_iter, "tol": c.reference_tol, "max_wall_time": 1e6}
+
+    def _rhs_sx(self, x, u, feet):
+        """ẋ = F(x, u): eqs. (8)–(10) with body-frame ω; the torque is Σ (p_i − r) × f_i = Σ f_i × (r − p_i)."""
+        cfg = self.robot.cfg
+        r, v, th, w = x[0:3], x[3:6], x[6:9], x[9:12]
+        inertia = ca.DM(cfg.inertia)
+        mg = cfg.mass * cfg.gravity
+        force_sum, torque = ca.SX.zeros(3), ca.SX.zeros(3)
+        for i in range(3):
+            f = mg * u[3 * i : 3 * i + 3]
+            force_sum += f
+            torque += ca.cross(feet[i, :].T - r, f)
+        acc = force_sum / cfg.mass + ca.DM([0.0, 0.0, -cfg.gravity])
+        torque_body = _rot_sx(th).T @ torque
+        w_dot = (torque_body - ca.cross(w, inertia * w)) / inertia
+        return ca.vertcat(v, acc, euler_rate_inverse(th, lib=ca) @ w, w_dot)
+
+    def _box_sx(self, x, feet, centers, rots):
+        """Eq. (7) as `Hexapod.box_coords` computes it: leg_rot (R(θ)ᵀ (p − r) − box centre) / half-size."""
+        r_t = _rot_sx(x[6:9]).T
+        half = ca.DM(self.robot.box_half)
+        rows = []
+        for i in range(3):
+            body = r_t @ (feet[i, :].T - x[0:3])
+            rows.append(rots[i] @ (body - centers[i, :].T) / half)
+        return ca.vertcat(*rows)
+
+    # ----- parameters and guesses -------------------------------------------------------------------------
+    def parameters(self, request: TransitionRequest, mu: float | None = None) -> np.ndarray:
+        """The NLP parameter vector p for a request (friction μ from the robot config unless given)."""
+        legs = TRIPODS[int(request.stance_tripod)]
+        mu = self.robot.cfg.friction if mu is None else mu
+        return np.concatenate([
+            *_rest_states(request), np.asarray(request.stance_feet, float).ravel(), [request.duration, mu],
+            self.robot.box_center[legs].ravel(), self.robot.leg_rot[legs].ravel(),
+        ])
+
+    def initial_guess(self, request: TransitionRequest) -> np.ndarray:
+        """Linear interpolation of the states (velocities zero, as at both ends), each leg carrying m g / 3."""
+        n = self.cfg.n_intervals
+        s = np.arange(1, n)[:, None] / n
+        x0, xT = _rest_states(request)
+        states = (1 - s) * x0 + s * xT
+        forces = np.tile([0.0, 0.0, 1.0 / 3.0], 3 * n)
+        return np.concatenate([states.ravel(), forces])
+
+    def unpack(self, z: np.ndarray, request: TransitionRequest) -> tuple[np.ndarray, np.ndarray]:
+        """Decision vector → (states (N+1, 12) with the fixed endpoints, scaled forces (N, 3, 3))."""
+        n, L = self.cfg.n_intervals, self.layout
+        x0, xT = _rest_states(request)
+        xs = np.vstack([x0, np.asarray(L.states(z)).reshape(n - 1, NX), xT])
+        return xs, np.asarray(L.forces(z)).reshape(n, 3, 3)
+
+    # ----- independent re-check ---------------------------------------------------------------------------
+    def constraint_violation(self, request: TransitionRequest, xs: np.ndarray, us: np.ndarray,
+                             mu: float | None = None) -> float:
+        """Max violation (scaled units) of every NLP constraint at (xs, us), re-evaluated in numpy.
+
+        Independent of Ipopt's own view (which measures violation after its internal scaling and accepts
+        constr_viol_tol): this is what condition (c) of the classification rule reads. Includes the box rows
+        at all nodes 0..N, so it would also catch an endpoint the pre-check wrongly passed.
+        """
+        robot = self.robot
+        mu = robot.cfg.friction if mu is None else mu
+        dt = request.duration / self.cfg.n_intervals
+        feet = np.asarray(request.stance_feet, float)
+        legs = TRIPODS[int(request.stance_tripod)]
+        defect = xs[1:] - xs[:-1] - dt * srbd_rhs_np(robot, xs[:-1], us, feet)
+        body = np.einsum("kba,kjb->kja", _rot_np(xs[:, 6:9]), feet[None] - xs[:, None, 0:3])  # Rᵀ (p − r)
+        box = np.einsum("jab,kjb->kja", robot.leg_rot[legs], body - robot.box_center[legs]) / robot.box_half
+        ux, uy, uz = us[..., 0], us[..., 1], us[..., 2]
+        return float(max(
+            np.max(np.abs(defect)),
+            np.max(np.abs(box)) - 1.0,
+            np.max(-uz),
+            np.max(np.abs(ux) - mu * uz),
+            np.max(np.abs(uy) - mu * uz),
+        ))
+
+    def g(self, z: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """The NLP's constraint rows at (z, p), as CasADi evaluates them (used by tests to cross-check numpy)."""
+        return np.asarray(self._g_fun(z, p)).ravel()
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(lbg, ubg, lbz, ubz) of the NLP."""
+        return self._lbg, self._ubg, self._lbz, self._ubz
+
+    # ----- public API -------------------------------------------------------------------------------------
+    def kinematic_check(self, request: TransitionRequest) -> FeasibilityResult:
+        """The paper's without-TFM baseline: validation and endpoint boxes only, no NLP."""
+        t0 = time.perf_counter()
+        pre = self._pre_check(request)
+        if pre is None:
+            pre = FeasibilityResult(True, Reason.OK, message="endpoint kinematics only")
+        pre.solve_time = time.perf_counter() - t0
+        return pre
+
+    def check(self, request: TransitionRequest, with_trajectory: bool = False, mu: float | None = None
+              ) -> FeasibilityResult:
+        """Decide one transition by the classification rule of the class docstring.
+
+        `mu` overrides the friction coefficient for this call only (a parameter of the built NLP, no rebuild).
+        with_trajectory: attach {"t", "x" (N+1, 12), "f" (N, 3, 3) newtons} whenever the NLP ran.
+        """
+        t0 = time.perf_counter()
+        pre = self._pre_check(request)
+        if pre is not None:
+            pre.solve_time = time.perf_counter() - t0
+            return pre
+        result = self._solve(request, with_trajectory, mu)
+        result.solve_time = time.perf_counter() - t0
+        return result
+
+    def _pre_check(self, request: TransitionRequest) -> FeasibilityResult | None:
+        bad = validate(request, self.field_bounds, self.cfg.field_margin)
+        if bad is not None:
+            return bad
+        reason = endpoint_check(self.robot, request)
+        if reason is not None:
+            return FeasibilityResult(False, reason, message=f"endpoint check: {reason.value}")
+        return None
+
+    def _solve(self, request: TransitionRequest, with_trajectory: bool, mu: float | None) -> FeasibilityResult:
+        p = self.parameters(request, mu)
+        try:
+            sol = self._solver(x0=self.initial_guess(request), p=p, lbx=self._lbz, ubx=self._ubz,
+                               lbg=self._lbg, ubg=self._ubg)
+        except RuntimeError as exc:  # CasADi still raises on some internal errors with error_on_fail off
+            return FeasibilityResult(False, Reason.DYNAMICS, message=f"solver error: {exc}")
+        stats = self._solver.stats()
+        status = str(stats.get("return_status", "unknown"))
+        iterations = int(stats.get("iter_count", 0))
+        z = np.asarray(sol["x"]).ravel()
+        xs, us = self.unpack(z, request)
+        violation = self.constraint_violation(request, xs, us, mu) if np.all(np.isfinite(z)) else math.inf
+        if status in _TIME_LIMIT_STATUSES:
+            reason = Reason.TIME_LIMIT
+        elif status in self._success and violation <= self.cfg.check_tol:
+            reason = Reason.OK
+        else:
+            reason = Reason.DYNAMICS
+        message = f"{status}; max violation {violation:.2e}"
+        result = FeasibilityResult(reason is Reason.OK, reason, iterations=iterations, message=message)
+        if with_trajectory:
+            n = self.cfg.n_intervals
+            f = us * self.robot.cfg.mass * self.robot.cfg.gravity
+            result.trajectory = {"t": np.linspace(0.0, request.duration, n + 1), "x": xs, "f": f}
+        return result
