@@ -88,6 +88,11 @@ class Bus:
         """Subscribe; for weights pass `zenoh.handlers.RingChannel(1)` so only the newest is kept."""
         return self._keep(self.session.declare_subscriber(key, handler))
 
+    def subscribe_latest(self, key: str) -> zenoh.Subscriber:
+        """A subscriber keeping only the newest sample (RingChannel(1)): `sub.try_recv()` gives it or None.
+        For weights: a slow actor skips versions instead of pushing back on the learner."""
+        return self.subscriber(key, zenoh.handlers.RingChannel(1))
+
     def publisher(self, key: str, block: bool = True, express: bool | None = None) -> zenoh.Publisher:
         """A publisher with congestion control BLOCK (experience must not be dropped) unless block=False."""
         cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP

@@ -366,7 +366,10 @@ class Status:
     detail: dict = field(default_factory=dict)
 
 
-MESSAGE_TYPES = {c.TYPE: c for c in (FeasibilityRequest, FeasibilityReply, ErrorReply, Weights, RolloutBatch, Metrics, Status)}
+MESSAGE_TYPES = {
+    c.TYPE: c for c in (FeasibilityRequest, FeasibilityReply, ErrorReply, Weights, RolloutBatch, Metrics, Status)
+}
+"""Wire type name → message class."""
 
 
 def _validate(cls, d: dict):

@@ -1,0 +1,196 @@
+"""Throughput of the feasibility pool over Zenoh, for 1 and 2 (or more) worker processes.
+
+    python -m bench.pool --workers 1 2 --requests 400
+
+Starts a router in this process and M `python -m feasibility_workers.worker` subprocesses, replays one fixed
+set of realistic requests (feet at their box centres on flat ground, target CoM perturbed by about a
+centimetre) through the `Dispatcher` with `--concurrency` requests outstanding, and reports requests per second
+for each M and the ratio to M = 1. The last line is JSON. The bench process itself (router + dispatcher) also
+needs CPU: on a 2-core machine two workers plus the bench share the cores. Other programs loading the machine
+show up in `other_load_cores`; `--repeat R` keeps the fastest of R replays per pool size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from common.bus import free_endpoint, open_session, router
+from common.config import RobotConfig
+from common.robot import TRIPODS, Hexapod
+from common.transition import TransitionRequest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def make_requests(n: int, seed: int = 0, scale: float = 0.012, com=(0.6, 0.6, 0.075)) -> list[TransitionRequest]:
+    """n transitions at rest: stance feet at their box centres at the start pose, swing targets at their box
+    centres at the target pose, both on flat ground (z = 0); target CoM = start + U(±scale) in x, y and
+    U(±scale/2) in z; tripods alternate. scale 0.012 → nearly all feasible (NLP solved); 0.025 → a mix with
+    kinematic rejections."""
+    hx, rng = Hexapod(), np.random.default_rng(seed)
+    com0, eu = np.asarray(com, dtype=float), np.zeros(3)
+    out = []
+    for i in range(n):
+        c = i % 2
+        d = rng.uniform(-scale, scale, 3) * np.array([1.0, 1.0, 0.5])
+        com1 = com0 + d
+        stance = hx.box_center_world(TRIPODS[c], com0, eu)
+        swing = hx.box_center_world(TRIPODS[1 - c], com1, eu)
+        stance[:, 2] = swing[:, 2] = 0.0
+        out.append(TransitionRequest(com0.copy(), eu.copy(), com1, eu.copy(), stance, swing, c,
+                                     RobotConfig().step_duration))
+    return out
+
+
+def spawn_worker(endpoint: str, run: str, wid: str, quiet: bool = True) -> subprocess.Popen:
+    """Start `python -m feasibility_workers.worker` (a fresh interpreter: no fork of a Zenoh session)."""
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    out = subprocess.DEVNULL if quiet else None
+    return subprocess.Popen([sys.executable, "-m", "feasibility_workers.worker", "--endpoint", endpoint,
+                             "--run", run, "--id", wid], env=env, cwd=ROOT, stdout=out)
+
+
+def stop_workers(procs: list[subprocess.Popen], timeout: float = 10.0) -> list[int]:
+    """SIGTERM each worker, wait, SIGKILL stragglers; returns the exit codes."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    codes = []
+    for p in procs:
+        try:
+            codes.append(p.wait(timeout))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes.append(p.wait())
+    return codes
+
+
+def _proc_cpu(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc)."""
+    with open(f"/proc/{pid}/stat") as f:
+        parts = f.read().rsplit(")", 1)[1].split()
+    return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _machine_busy() -> float:
+    """CPU seconds all cores have spent busy so far (Linux /proc/stat)."""
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:]]
+    idle = v[3] + v[4]
+    return (sum(v[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def replay(dispatcher, requests: list[TransitionRequest], concurrency: int) -> tuple[float, dict]:
+    """Send every request with at most `concurrency` outstanding; (wall time s, reason counts)."""
+    t0, nxt, done, reasons = time.perf_counter(), 0, 0, {}
+    while done < len(requests):
+        while nxt < len(requests) and nxt - done < concurrency:
+            dispatcher.submit(nxt, requests[nxt])
+            nxt += 1
+        for _, res in dispatcher.poll(timeout=0.5):
+            done += 1
+            reasons[res.reason.value] = reasons.get(res.reason.value, 0) + 1
+    return time.perf_counter() - t0, reasons
+
+
+def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1) -> dict:
+    """Start m workers, replay `requests` `repeat` times, keep the fastest replay (others may load the CPU)."""
+    from actors.dispatcher import Dispatcher
+
+    run = f"bench{m}_{os.getpid()}"
+    procs = [spawn_worker(endpoint, run, f"w{i}") for i in range(m)]
+    try:
+        with open_session(endpoint) as bus, Dispatcher(bus, run) as d:
+            if not d.wait_for_workers(m, timeout=60):
+                raise RuntimeError(f"only {d.live_workers()} of {m} workers came up")
+            replay(d, requests[: 8 * m], concurrency)  # warm-up: first solves, connections
+            best = None
+            for _ in range(repeat):
+                cpu0, wcpu0, busy0 = time.process_time(), [_proc_cpu(p.pid) for p in procs], _machine_busy()
+                wall, reasons = replay(d, requests, concurrency)
+                cpu = time.process_time() - cpu0  # this process: dispatcher + router + Zenoh threads
+                wcpu = [_proc_cpu(p.pid) - c for p, c in zip(procs, wcpu0)]
+                others = _machine_busy() - busy0 - cpu - sum(wcpu)  # everything else on the machine
+                if best is None or wall < best[0]:
+                    best = (wall, reasons, cpu, wcpu, others)
+            wall, reasons, cpu, wcpu, others = best
+            st = d.stats()
+    finally:
+        codes = stop_workers(procs)
+    return {"workers": m, "requests": len(requests), "wall_s": wall, "req_s": len(requests) / wall,
+            "reasons": reasons, "retries": st["retries"], "exit_codes": codes,
+            "bench_cpu_ms_per_req": 1e3 * cpu / len(requests),
+            "worker_cpu_ms_per_req": 1e3 * sum(wcpu) / len(requests),
+            "worker_cpu_fraction": [round(c / wall, 3) for c in wcpu],
+            "other_load_cores": max(0.0, others / wall),
+            "per_worker": {k: v["answered"] for k, v in st["workers"].items()}}
+
+
+def _router_process(endpoint: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.Popen([sys.executable, "-m", "common.bus", "--endpoint", endpoint], env=env, cwd=ROOT,
+                         stdout=subprocess.PIPE, text=True)
+    p.stdout.readline()  # "router listening on ..."
+    return p
+
+
+def serial_rate(requests) -> float:
+    """In-process TFM rate on this core (no bus), for reference."""
+    from feasibility_workers.tfm import TFM
+
+    tfm = TFM()
+    t0 = time.perf_counter()
+    for r in requests:
+        tfm.check(r)
+    return len(requests) / (time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.pool", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="pool sizes to measure")
+    ap.add_argument("--requests", type=int, default=400, help="requests per measurement")
+    ap.add_argument("--concurrency", type=int, default=16, help="requests outstanding (like envs in flight)")
+    ap.add_argument("--scale", type=float, default=0.012, help="CoM perturbation (m), see make_requests")
+    ap.add_argument("--repeat", type=int, default=1, help="replays per pool size; the fastest is reported")
+    ap.add_argument("--serial", action="store_true", help="also measure the in-process TFM rate")
+    ap.add_argument("--router-process", action="store_true",
+                    help="run the router as a subprocess (python -m common.bus) instead of in this process")
+    args = ap.parse_args(argv)
+    requests = make_requests(args.requests, scale=args.scale)
+    endpoint = free_endpoint()
+    rows = {}
+    hub = _router_process(endpoint) if args.router_process else router(endpoint)
+    try:
+        for m in args.workers:
+            rows[m] = bench(endpoint, m, requests, args.concurrency, args.repeat)
+            print(f"{m} worker(s): {rows[m]['req_s']:.1f} req/s  {rows[m]}", flush=True)
+    finally:
+        if args.router_process:
+            stop_workers([hub])
+        else:
+            hub.close()
+    base = rows.get(1, rows[min(rows)])["req_s"]
+    summary = {"req_s": {m: round(r["req_s"], 1) for m, r in rows.items()},
+               "ratio": {m: round(r["req_s"] / base, 3) for m, r in rows.items()},
+               "requests": args.requests, "concurrency": args.concurrency,
+               "reasons": rows[max(rows)]["reasons"],
+               "bench_cpu_ms_per_req": {m: round(r["bench_cpu_ms_per_req"], 3) for m, r in rows.items()},
+               "worker_cpu_ms_per_req": {m: round(r["worker_cpu_ms_per_req"], 3) for m, r in rows.items()},
+               "other_load_cores": {m: round(r["other_load_cores"], 2) for m, r in rows.items()},
+               "load_avg_1min": round(os.getloadavg()[0], 2)}
+    if args.serial:
+        summary["serial_req_s"] = round(serial_rate(requests[:200]), 1)
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,282 @@
+"""A feasibility worker: one TFM, one queryable, one request at a time.
+
+    python -m feasibility_workers.worker --endpoint tcp/127.0.0.1:7447 --run RUN --id w0
+
+The worker declares a queryable on `keys.worker(run, id)` and a liveliness token on
+`keys.worker_liveliness(run, id)`, then serves queries one by one on its main thread (the NLP is CPU-bound; a
+second query waits in the worker's queue). Every query gets exactly one reply: a `FeasibilityReply`, or a
+`query.reply_err` with an `ErrorReply` ("malformed" for a payload that is not a valid `FeasibilityRequest`,
+"busy" when the queue is full or the worker is stopping, "internal" if the TFM raised). A bad request never kills
+the worker. About once a second it puts `Metrics` (requests served, busy fraction, solve-time p50/p95, errors)
+on `keys.metrics(run, "worker", id)`. SIGTERM/SIGINT: finish the current solve, answer the queued queries
+"busy", close every entity, exit 0.
+
+`Worker` also runs in-process (`Worker(bus, run, wid).start()` serves on a thread) for tests and serial runs.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # before numpy (and CasADi's BLAS) is imported: one core per worker process
+
+import argparse  # noqa: E402
+import queue  # noqa: E402
+import signal  # noqa: E402
+import sys  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+import traceback  # noqa: E402
+
+import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
+from zenoh.handlers import Callback  # noqa: E402
+
+from common import protocol as P  # noqa: E402
+from common.bus import Bus, open_session  # noqa: E402
+from common.codec import unpackb  # noqa: E402
+from common.config import BusConfig  # noqa: E402
+
+
+def limit_threads() -> None:
+    """One compute thread per process: BLAS variables (effective if set before numpy loads) and torch."""
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    if "torch" in sys.modules:  # the worker never needs torch; do not pay its import just to configure it
+        sys.modules["torch"].set_num_threads(1)
+
+
+class _Window:
+    """Counters of one metrics period."""
+
+    def __init__(self):
+        self.t0 = time.monotonic()
+        self.served = 0
+        self.errors = 0
+        self.busy = 0.0
+        self.solve_times: list[float] = []
+
+
+class Worker:
+    """Serves `FeasibilityRequest`s on `keys.worker(run, wid)` with one TFM.
+
+    bus: an open `Bus` (not closed by the worker). tfm: an object with `.check(TransitionRequest)`; default
+    `TFM()` built here once. queue_size: queries held (solving + waiting) before answering "busy".
+    """
+
+    def __init__(self, bus: Bus, run: str, wid: str, tfm=None, queue_size: int | None = None,
+                 metrics_period: float | None = None, cfg: BusConfig | None = None):
+        cfg = cfg or BusConfig()
+        self.bus, self.run, self.wid = bus, run, str(wid)
+        self.key = P.keys.worker(run, self.wid)
+        if tfm is None:
+            from feasibility_workers.tfm import TFM
+
+            tfm = TFM()
+        self.tfm = tfm
+        self.queue_size = queue_size or cfg.worker_queue
+        self.metrics_period = metrics_period or cfg.metrics_period
+        self._queue: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._accepting = False
+        self._gate = threading.Lock()
+        self._solving = 0
+        self._entities: list = []
+        self._thread: threading.Thread | None = None
+        self.served = 0
+        self.errors = 0
+        self.rejected_busy = 0
+        self._win = _Window()
+        self._last_metrics = time.monotonic()
+
+    # ----- pure request handling (no bus) ------------------------------------------------------------------------
+    def handle(self, payload: bytes) -> tuple[bool, bytes]:
+        """(True, FeasibilityReply bytes) or (False, ErrorReply bytes) for one request payload."""
+        try:
+            msg = P.decode(payload, expect=P.FeasibilityRequest)
+        except P.ProtocolError as e:
+            return False, self._error(_peek_request_id(payload), "malformed", str(e))
+        try:
+            result = self.tfm.check(msg.transition_request())
+            return True, P.encode(P.FeasibilityReply.of(msg.request_id, result, self.wid))
+        except Exception as e:  # a TFM bug must not kill the worker; the dispatcher retries elsewhere
+            traceback.print_exc(file=sys.stderr)
+            return False, self._error(msg.request_id, "internal", f"{type(e).__name__}: {e}")
+
+    def _error(self, rid, code: str, message: str) -> bytes:
+        return P.encode(P.ErrorReply(rid, code, message[:2000], self.wid))
+
+    # ----- bus side -----------------------------------------------------------------------------------------------
+    def _on_query(self, query: zenoh.Query) -> None:
+        """Zenoh thread: enqueue, or answer "busy" right away."""
+        with self._gate:  # no query may slip into the queue after _shutdown drained it
+            accept = self._accepting and self._queue.qsize() + self._solving < self.queue_size
+            if accept:
+                self._queue.put(query)
+        if not accept:
+            self.rejected_busy += 1
+            self._reply(query, False, self._error(None, "busy", f"worker {self.wid} is full or stopping"))
+
+    def _reply(self, query: zenoh.Query, ok: bool, body: bytes) -> None:
+        try:
+            with query:
+                if ok:
+                    query.reply(self.key, body)
+                else:
+                    query.reply_err(body)
+        except Exception as e:  # the caller gave up (timeout) or the session is closing
+            print(f"worker {self.wid}: reply failed: {e}", file=sys.stderr)
+
+    def declare(self) -> "Worker":
+        """Declare the queryable, then the liveliness token (so a visible worker can always be queried)."""
+        self._accepting = True
+        self._entities.append(self.bus.queryable(self.key, Callback(self._on_query)))
+        self._entities.append(self.bus.token(P.keys.worker_liveliness(self.run, self.wid)))
+        self._status("ready")
+        return self
+
+    def serve(self) -> None:
+        """Main loop until `stop()`: one query at a time, metrics every period."""
+        while not self._stop.is_set():
+            try:
+                query = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                query = None
+            if query is not None:
+                self._serve_one(query)
+            if time.monotonic() - self._last_metrics >= self.metrics_period:
+                self.publish_metrics()
+        self._shutdown()
+
+    def _serve_one(self, query: zenoh.Query) -> None:
+        t0 = time.perf_counter()
+        self._solving = 1
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        ok, body = self.handle(payload)
+        self._reply(query, ok, body)
+        self._solving = 0
+        dt = time.perf_counter() - t0
+        self.served += 1
+        self._win.served += 1
+        self._win.busy += dt
+        self._win.solve_times.append(dt)
+        if not ok:
+            self.errors += 1
+            self._win.errors += 1
+
+    def metrics(self) -> dict:
+        """What is put on the bus: totals (served, errors, rejected_busy) and, over the window since the last put,
+        window (s), window_served, window_errors, busy_fraction (share of the window spent serving),
+        solve_p50 / solve_p95 (s per request: decode + TFM + reply), and the queue length now."""
+        w, now = self._win, time.monotonic()
+        st = np.asarray(w.solve_times) if w.solve_times else np.zeros(1)
+        return {
+            "served": self.served, "errors": self.errors, "rejected_busy": self.rejected_busy,
+            "window": now - w.t0, "window_served": w.served, "window_errors": w.errors,
+            "busy_fraction": min(1.0, w.busy / max(now - w.t0, 1e-9)),
+            "solve_p50": float(np.percentile(st, 50)), "solve_p95": float(np.percentile(st, 95)),
+            "queue": self._queue.qsize(),
+        }
+
+    def publish_metrics(self) -> None:
+        values = self.metrics()
+        self._win, self._last_metrics = _Window(), time.monotonic()
+        try:
+            self.bus.put(P.keys.metrics(self.run, "worker", self.wid),
+                         P.encode(P.Metrics("worker", self.wid, time.time(), values)), block=False)
+        except Exception as e:  # metrics are best effort
+            print(f"worker {self.wid}: metrics put failed: {e}", file=sys.stderr)
+
+    def _status(self, state: str) -> None:
+        try:
+            self.bus.put(P.keys.status(self.run, "worker", self.wid),
+                         P.encode(P.Status("worker", self.wid, time.time(), state, {"served": self.served})))
+        except Exception:
+            pass
+
+    def _shutdown(self) -> None:
+        """Leave the pool first (token, queryable), then answer every queued query "busy"."""
+        with self._gate:
+            self._accepting = False
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        self._entities.clear()
+        while True:
+            try:
+                q = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            self._reply(q, False, self._error(None, "busy", f"worker {self.wid} is stopping"))
+        self._status("stopped")
+
+    # ----- in-process use -------------------------------------------------------------------------------------
+    def start(self) -> "Worker":
+        """Declare and serve on a daemon thread."""
+        self.declare()
+        self._thread = threading.Thread(target=self.serve, name=f"worker-{self.wid}", daemon=True)
+        self._thread.start()
+        return self
+
+    def request_stop(self) -> None:
+        """Ask `serve` to return after the current request (safe from a signal handler)."""
+        self._stop.set()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop serving (after the current request) and undeclare; joins the thread if `start` made one."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def __enter__(self) -> "Worker":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def _peek_request_id(payload: bytes):
+    """Best effort: the request id of a payload that failed validation, for the error reply."""
+    try:
+        d = unpackb(payload)
+        rid = d.get("request_id") if isinstance(d, dict) else None
+        return rid if isinstance(rid, (int, str)) and not isinstance(rid, bool) else None
+    except Exception:
+        return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m feasibility_workers.worker",
+                                 description="Serve transition feasibility requests over Zenoh.")
+    d = BusConfig()
+    ap.add_argument("--endpoint", default=d.endpoint, help="router endpoint to connect to (default %(default)s)")
+    ap.add_argument("--run", default=d.run, help="run name (key prefix hexapod/<run>/)")
+    ap.add_argument("--id", required=True, help="worker id, unique in the run (letters, digits, _ . -)")
+    ap.add_argument("--mode", default="fast", choices=("fast", "reference"), help="TFM mode")
+    ap.add_argument("--queue", type=int, default=d.worker_queue, help="queued requests before answering busy")
+    ap.add_argument("--metrics-period", type=float, default=d.metrics_period, help="seconds between metrics")
+    ap.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
+    args = ap.parse_args(argv)
+    P.keys.worker(args.run, args.id)  # validate names before building anything
+
+    limit_threads()
+    from feasibility_workers.tfm import TFM
+
+    tfm = TFM(mode=args.mode)
+    with open_session(args.endpoint, path=args.config) as bus:
+        worker = Worker(bus, args.run, args.id, tfm=tfm, queue_size=args.queue, metrics_period=args.metrics_period)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: worker.request_stop())
+        worker.declare()
+        print(f"worker {args.id} ready on {worker.key} (TFM built in {tfm.build_s:.2f} s)", flush=True)
+        worker.serve()
+    print(f"worker {args.id} stopped after {worker.served} requests", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

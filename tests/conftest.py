@@ -1,0 +1,62 @@
+"""Shared fixtures: a real Zenoh router on loopback (multicast scouting off), client sessions, worker
+subprocesses. Integration tests use real sessions, never mocks."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+from common.bus import free_endpoint, open_session, router  # noqa: E402
+
+_runs = itertools.count()
+
+
+@pytest.fixture
+def zenoh_hub():
+    """A Python-run Zenoh router listening on tcp/127.0.0.1:<free port>; yields the endpoint, closes after."""
+    endpoint = free_endpoint()
+    hub = router(endpoint)
+    try:
+        yield endpoint
+    finally:
+        hub.close()
+
+
+@pytest.fixture
+def run_name():
+    """A run name unique to the test (keys hexapod/<run>/... never collide)."""
+    return f"t{os.getpid()}_{next(_runs)}"
+
+
+@pytest.fixture
+def bus(zenoh_hub):
+    """A client session of the hub; every entity declared through it is closed after the test."""
+    with open_session(zenoh_hub) as b:
+        yield b
+
+
+@pytest.fixture
+def worker_procs(zenoh_hub, run_name):
+    """Factory: start(wid) → a `python -m feasibility_workers.worker` subprocess on the hub; all are killed
+    after the test if still running."""
+    from bench.pool import spawn_worker
+
+    procs = []
+
+    def start(wid: str):
+        p = spawn_worker(zenoh_hub, run_name, wid, quiet=False)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+            p.wait(10)
