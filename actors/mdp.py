@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from common.config import EnvConfig
-from common.observation import HEIGHT_SCALE, KNN, LOCAL_SCALE
+from common.observation import HEIGHT_SCALE, KNN
 from common.robot import TRIPODS, Hexapod, euler_to_matrix, plane_attitude
 from common.terrain import Terrain, make_terrain
 from common.transition import FeasibilityResult, Reason, TransitionRequest
@@ -234,9 +234,7 @@ class PileMDP:
         swing = state.swing_legs
         centres = robot.box_center_world(swing, state.com, state.euler)
         local_idx = np.stack([terrain.nearest(p, c.n_local) for p in centres])
-        yaw_rot = np.array([[np.cos(state.euler[2]), np.sin(state.euler[2])], [-np.sin(state.euler[2]), np.cos(state.euler[2])]])
-        rel = terrain.piles[local_idx] - centres[:, None, :]
-        rel[..., :2] = rel[..., :2] @ yaw_rot.T
+        local_box = robot.box_coords(np.repeat(swing, c.n_local), terrain.piles[local_idx.ravel()], state.com, state.euler)
         stance = state.feet[state.stance_legs]
         com_n = np.array([(state.com[0] - centre[0]) / half, (state.com[1] - centre[1]) / half, state.com[2] / HEIGHT_SCALE])
         to_target = ep.target - state.com[:2]
@@ -254,6 +252,6 @@ class PileMDP:
             "knn": ep.knn,
             "field_id": np.array([ep.field_id], dtype=np.int64),
             "local_idx": local_idx.astype(np.int64),
-            "local_rel": (rel / LOCAL_SCALE).astype(np.float32),
+            "local_rel": local_box.reshape(3, c.n_local, 3).astype(np.float32),
             "proprio": proprio.astype(np.float32),
         }

@@ -12,7 +12,9 @@ Keys and shapes (P = max_piles, L = n_local, batch dims in front):
                                encode each distinct field once per minibatch.
 - "local_idx"  (3, L) int64    for each swing leg (order TRIPODS[1 - c]), the L piles nearest to its box centre
                                at the current pose, nearest first.
-- "local_rel"  (3, L, 3) float32  those piles minus the box centre, in the yaw-aligned body frame, / LOCAL_SCALE.
+- "local_rel"  (3, L, 3) float32  those piles in the leg's box coordinates at the current pose (leg frame, relative
+                               to the box centre, divided by the box half-size: inside the box iff all |.| ≤ 1),
+                               the frame in which eq. (7) is simplest to learn.
 - "proprio"    (PROPRIO_DIM,) float32, the concatenation of PROPRIO_LAYOUT in order.
 """
 
@@ -20,8 +22,6 @@ from __future__ import annotations
 
 HEIGHT_SCALE = 0.1
 """Metres per unit of normalised height."""
-LOCAL_SCALE = 0.1
-"""Metres per unit of `local_rel`."""
 KNN = 5
 """Neighbourhood size of the pile graph (§3.4: the 5 closest points)."""
 
