@@ -172,13 +172,21 @@ class PolicyConfig:
     """FC1, FC2, FC3 widths; FC1 takes [mean-pool, max-pool of the node embeddings, proprio, leg features]."""
     fc4_cells: int = 128
     """FC4 width; FC4 takes [FC3 output, O1 output, leg features] and feeds O2 (the 3 foothold selectors)."""
-    init_log_std: float = 0.0
-    """Initial log σ of the standalone scale (TorchRL's AddStateIndependentNormalScale default: σ = 1)."""
+    init_log_std: float = -1.6
+    """Initial log σ of the standalone scale (σ ≈ 0.2). TorchRL's default 0 (σ = 1, ppo_mujoco) makes the initial
+    tanh-Gaussian nearly uniform on (-1, 1)^8, and uniformly random actions are almost never feasible here
+    (ΔCoM up to 50 mm, Δroll/Δpitch up to 10° per step): measured on E1/kinematic, σ = 1 → <1 % of steps
+    accepted and no learning in 20k steps; σ = 0.37 → 15 %; σ = 0.2 → 26 % at the start, 45–60 % after 60k."""
     scale_lb: float = 1e-4
     """Lower bound of σ (tensordict's default; ppo_mujoco uses 1e-8)."""
+    init_selector_loc: float = -1.2
+    """Initial pre-tanh mean of the 3 foothold selectors (bias of O2): tanh(-1.2) ≈ -0.83, i.e. rank 0 of the
+    n_p = 8 candidates of eq. (3) with rank 1 within reach of σ. 0 would start at the middle rank (the 5th
+    nearest pile), which is rarely inside the swing box."""
     critic_shares_encoder: bool = False
-    """False: the value network has its own encoder of the same design (separate weights). True: it reuses the
-    actor's GAT through a detached copy of its output (cheaper, but the value loss cannot shape the encoder)."""
+    """False: the value network has its own encoder of the same design (separate weights). True: it runs the
+    actor's GAT without gradient (saves the critic's GAT backward and parameters; the value loss then cannot
+    shape the pile features)."""
 
 
 @dataclass(frozen=True)
@@ -197,8 +205,10 @@ class PPOConfig:
     mini_batch_size: int = 512
     """Frames per gradient step. Reference 64; raised because the cost of a minibatch is dominated by encoding its
     distinct pile fields (~20 in a 2048-frame batch), which 64 frames would barely amortise."""
-    lr: float = 3e-4
-    """Adam learning rate (reference 3e-4)."""
+    lr: float = 1e-3
+    """Adam learning rate. Reference 3e-4 at 64-frame minibatches (320 steps per 2048 frames); with 512-frame
+    minibatches (40 steps) 1e-3 learned as fast per frame as 128-frame minibatches at 3e-4, in a third of the
+    time (E1/kinematic, 60k steps)."""
     adam_eps: float = 1e-5
     """Adam ε (reference 1e-5)."""
     anneal_lr: bool = True
@@ -206,8 +216,8 @@ class PPOConfig:
     total_frames: int = 1_000_000
     """Frames over which the learning rate is annealed (reference 1M; the paper trains 1M time steps)."""
     critic_coeff: float = 0.25
-    """Weight of the value loss (reference 0.25). Actor and critic are clipped separately, so with Adam this
-    mostly sets the relative step of the critic only through ε."""
+    """Weight of the value loss (reference 0.25). Actor and critic have separate parameters and separate
+    gradient clipping, and Adam is invariant to a gradient's scale, so this changes little; kept for parity."""
     entropy_coeff: float = 0.0
     """Entropy bonus weight (reference 0.0)."""
     loss_critic_type: str = "l2"
@@ -217,6 +227,11 @@ class PPOConfig:
     max_grad_norm: float = 1.0
     """Gradient-norm clip applied to the actor's and the critic's gradients separately (TorchRL PPO tutorial: 1.0;
     the MuJoCo reference has none)."""
+    value_norm: bool = True
+    """Not in the reference: the critic predicts value targets normalised by running statistics (PopArt-style,
+    outputs preserved when the statistics move; see common.policy.ValueNet). Our returns are O(10–100)."""
+    value_norm_beta: float = 0.9
+    """EMA decay of those statistics per update (debiased)."""
     recompute_advantage: bool = True
     """Recompute GAE with the current critic at the start of every epoch, as the reference does; False computes
     it once per batch."""
@@ -250,6 +265,9 @@ class TrainConfig:
     """Seeds the networks, the learner and the environments."""
     resume: bool = False
     """Continue from <logdir>/<name>/checkpoint.pt if it exists."""
+    max_episode_steps: int = 0
+    """Episode cap override for the environments (0: EnvConfig.max_steps, the paper's 300); for short debugging
+    and smoke runs."""
 
 
 @dataclass(frozen=True)
@@ -268,7 +286,8 @@ class BusConfig:
     """Requests one dispatcher keeps outstanding per worker: one being solved plus one waiting in the worker's
     queue, so the worker never idles for a round trip, while a dying worker takes few requests with it."""
     max_attempts: int = 6
-    """Dispatches of one request before the dispatcher gives up and reports it infeasible (reason time_limit)."""
+    """Failed dispatches of one request (vanished worker, timeout, internal error; "busy" answers do not count)
+    before the dispatcher gives up and reports it infeasible (reason time_limit)."""
     suspect_time: float = 1.0
     """A worker whose `get` ended with no reply (it died or is leaving) gets no new request for this long (s),
     unless its liveliness token is seen again; this bridges the few ms before its token's deletion arrives."""

@@ -78,27 +78,27 @@ class GATLayer(nn.Module):
         nn.init.xavier_uniform_(self.att_dst)
         nn.init.xavier_uniform_(self.att_src)
 
-    def forward(self, h: torch.Tensor, nbr: torch.Tensor, nbr_valid: torch.Tensor) -> torch.Tensor:
-        """h (U, P, F); nbr (U, P, M) neighbour indices (column 0 = self); nbr_valid (U, P, M) bool.
-        Returns the pre-activation output (U, P, D).
+    def forward(self, h: torch.Tensor, gidx: torch.Tensor, nbr_valid: torch.Tensor) -> torch.Tensor:
+        """h (U, P, F) node features; gidx (U·P·M,) flat neighbour rows into h.view(U·P, F) (each node's M
+        neighbours, self first); nbr_valid (U, P, M) bool. Returns the pre-activation output (U, P, D).
 
         Computed in the input space, which is exact because everything is linear in W^k h_j:
-        a^T W^k h_j = (W^k^T a) · h_j, and (1/K) Σ_k Σ_j α_ij^k W^k h_j = (1/K) Σ_k W^k (Σ_j α_ij^k h_j).
-        Only the F-dim inputs of the neighbours are gathered, never the K·D-dim transformed features, which
-        is 4–40× less memory traffic (the cost of this layer on a CPU)."""
-        U, P, M = nbr.shape
+        a^T W^k h_j = (W^k^T a) · h_j and (1/K) Σ_k Σ_j α_ij^k W^k h_j = (1/K) Σ_k W^k (Σ_j α_ij^k h_j).
+        Only the F-dim inputs of the neighbours are gathered, never the K·D-dim transformed features: 4–40× less
+        memory traffic, which is what this layer costs on a CPU."""
+        U, P, M = nbr_valid.shape
         H, D = self.heads, self.out_dim
         F_in = h.shape[-1]
         W = self.lin.weight.view(H, D, F_in)
         v = torch.cat([torch.einsum("hdf,hd->fh", W, self.att_dst), torch.einsum("hdf,hd->fh", W, self.att_src)], 1)
         s = h @ v  # (U, P, 2H): a^T [W h_i || ·] and a^T [· || W h_j] for every node
         s_dst, s_src = s[..., :H], s[..., H:]
-        flat = nbr.reshape(U, P * M, 1)
-        s_j = torch.gather(s_src, 1, flat.expand(U, P * M, H)).view(U, P, M, H)
-        e = F.leaky_relu(s_dst.unsqueeze(2) + s_j, self.negative_slope)  # eq. (15)
+        s_j = s_src.reshape(U * P, H).index_select(0, gidx).view(U, P, M, H)
+        e = s_dst.unsqueeze(2) + s_j
+        e = torch.maximum(e, self.negative_slope * e)  # LeakyReLU (slope < 1), eq. (15)
         e = e.masked_fill(~nbr_valid.unsqueeze(-1), float("-inf"))
         alpha = torch.softmax(e, dim=2)  # eq. (14), over the neighbourhood
-        h_j = torch.gather(h, 1, flat.expand(U, P * M, F_in)).view(U, P, M, F_in)
+        h_j = h.reshape(U * P, F_in).index_select(0, gidx).view(U, P, M, F_in)
         agg = alpha.transpose(-1, -2) @ h_j  # (U, P, H, F): Σ_j α_ij^k h_j
         w_cat = W.permute(0, 2, 1).reshape(H * F_in, D)
         out = agg.reshape(U, P, H * F_in) @ w_cat / H  # (1/K) Σ_k W^k (…), eq. (13)
@@ -123,6 +123,8 @@ class FieldEncoder(nn.Module):
         self.leg_lin = nn.Linear(cfg.n_local * cfg.local_dim, cfg.leg_dim)
         _mlp_init(self.local_mlp, math.sqrt(2))
         _mlp_init(self.leg_lin, 1.0)
+        self.dedup_fields = True
+        """Encode each distinct field once (always, in use); False encodes every frame's field (benchmarks)."""
 
     @property
     def global_dim(self) -> int:
@@ -133,20 +135,24 @@ class FieldEncoder(nn.Module):
         U, P, _ = piles.shape
         self_idx = torch.arange(P, device=piles.device).view(1, P, 1).expand(U, P, 1)
         nbr = torch.cat([self_idx, knn.long()], dim=-1)  # (U, P, 1 + k)
-        nbr_mask = torch.gather(mask, 1, nbr.reshape(U, -1)).view(nbr.shape)
-        nbr_valid = nbr_mask & mask.unsqueeze(-1)
+        gidx = (nbr + P * torch.arange(U, device=piles.device).view(U, 1, 1)).reshape(-1)
+        nbr_valid = mask.reshape(-1)[gidx].view(nbr.shape) & mask.unsqueeze(-1)
         nbr_valid[..., 0] = True  # self always: a padded node's softmax stays finite (its output is zeroed below)
-        m = mask.unsqueeze(-1).to(piles.dtype)
-        h = piles * m
+        m = mask.unsqueeze(-1)
+        zero = piles.new_zeros(())
+        h = torch.where(m, piles, zero)  # `where`, not a product: even NaN padding cannot leak
         for layer in self.layers:
-            h = F.elu(layer(h, nbr, nbr_valid)) * m
+            h = torch.where(m, F.elu(layer(h, gidx, nbr_valid)), zero)
         return h
 
     def forward(self, piles, pile_mask, knn, field_id, local_idx, local_rel):
         """All inputs flattened to one batch dim N. Returns (global (N, 2D), legs (N, 3, leg_dim))."""
         N = piles.shape[0]
         fid = field_id.reshape(N)
-        uniq, inv = torch.unique(fid, return_inverse=True)
+        if self.dedup_fields:
+            uniq, inv = torch.unique(fid, return_inverse=True)
+        else:
+            uniq, inv = fid, torch.arange(N, device=fid.device)
         U = uniq.shape[0]
         first = torch.full((U,), N, dtype=torch.long, device=fid.device)
         first.scatter_reduce_(0, inv, torch.arange(N, device=fid.device), reduce="amin")
@@ -209,6 +215,7 @@ class PolicyNet(nn.Module):
         # Small output layers: the initial policy is centred (μ ≈ 0) whatever the observation.
         _mlp_init(self.o1, 0.01)
         _mlp_init(self.o2, 0.01)
+        nn.init.constant_(self.o2.bias, cfg.init_selector_loc)
 
     def features(self, *obs):
         lead, (piles, mask, knn, fid, lidx, lrel, proprio) = _flatten_obs(*obs)
@@ -225,7 +232,12 @@ class PolicyNet(nn.Module):
 
 class ValueNet(nn.Module):
     """Observation → state value V(s) (…, 1). Same design as PolicyNet's encoder and trunk, its own weights
-    unless `shared` (a PolicyNet) is given: then the GAT readout comes from `shared.encoder`, detached."""
+    unless `shared` (a PolicyNet) is given: then the GAT readout comes from `shared.encoder`, detached.
+
+    The output is de-normalised: V = μ + σ · (w·z + b), with (μ, σ) running statistics of the value targets
+    (buffers, updated by the learner through `update_target_stats`, PopArt-style: w, b are rescaled so that no
+    output changes when the statistics do). Returns here are O(−100) (−2 per rejected step, γ = 0.99), which an
+    output layer starting at 0 and moving ~lr per Adam step would take thousands of updates to fit."""
 
     def __init__(self, cfg: PolicyConfig | None = None, shared: PolicyNet | None = None):
         super().__init__()
@@ -242,6 +254,33 @@ class ValueNet(nn.Module):
         self.out = nn.Linear(cfg.trunk_cells[-1], 1)
         _mlp_init(self.trunk, 1.0)
         _mlp_init(self.out, 1.0)
+        self.register_buffer("target_mean", torch.zeros(1))
+        self.register_buffer("target_sq", torch.ones(1))
+        self.register_buffer("target_updates", torch.zeros((), dtype=torch.long))
+
+    @property
+    def target_std(self) -> torch.Tensor:
+        return (self.target_sq - self.target_mean**2).clamp_min(1e-4).sqrt()
+
+    @torch.no_grad()
+    def update_target_stats(self, targets: torch.Tensor, beta: float) -> None:
+        """Fold a batch of value targets into the EMA (μ, E[x²]) with decay `beta` per call (debiased), and
+        rescale the output layer so that every V(s) is unchanged (PopArt's "preserving outputs")."""
+        mu0, sd0 = self.target_mean.clone(), self.target_std.clone()
+        n = int(self.target_updates) + 1
+        t = targets.detach().reshape(-1).to(mu0.dtype)
+        if n == 1:
+            self.target_mean.copy_(t.mean().view(1))
+            self.target_sq.copy_((t**2).mean().view(1))
+        else:
+            # debiased EMA: weight of the new batch is (1-β)/(1-β^n)
+            w = (1 - beta) / (1 - beta**n)
+            self.target_mean.mul_(1 - w).add_(w * t.mean())
+            self.target_sq.mul_(1 - w).add_(w * (t**2).mean())
+        self.target_updates.fill_(n)
+        mu1, sd1 = self.target_mean, self.target_std
+        self.out.weight.mul_(sd0 / sd1)
+        self.out.bias.copy_((sd0 * self.out.bias + mu0 - mu1) / sd1)
 
     def forward(self, piles, pile_mask, knn, field_id, local_idx, local_rel, proprio):
         lead, (piles, mask, knn, fid, lidx, lrel, proprio) = _flatten_obs(
@@ -253,7 +292,8 @@ class ValueNet(nn.Module):
             with torch.no_grad():
                 glob, legs = self._shared[0].encoder(piles, mask, knn, fid, lidx, lrel)
         z = self.trunk(torch.cat([glob, proprio, legs.flatten(-2)], dim=-1))
-        return self.out(z).reshape(*lead, 1)
+        v = self.target_mean + self.target_std * self.out(z)
+        return v.reshape(*lead, 1)
 
 
 class _GaussianPolicy(nn.Module):
@@ -313,7 +353,7 @@ def deterministic():
 
 def action_distribution_params(actor: ProbabilisticActor, td) -> tuple[torch.Tensor, torch.Tensor]:
     """(loc, scale) of the actor's Gaussian before the tanh for observations `td`, without sampling."""
-    out = actor.module(td.select(*OBS_KEYS).copy())
+    out = actor.get_dist_params(td.select(*OBS_KEYS).copy())
     return out["loc"], out["scale"]
 
 

@@ -1,0 +1,448 @@
+"""The actor process: N pile environments, batched policy inference, asynchronous feasibility checks, rollouts
+shipped to the learner over Zenoh.
+
+    python -m actors.actor --endpoint tcp/127.0.0.1:7447 --run RUN --id a0 --envs 8 --feasibility tfm
+
+Each loop (`Actor.step`): the environments waiting for an action are acted on in one policy batch (stochastic
+action, its behaviour log-probability, the policy version); `PileMDP.propose` gives each a proposal; a boundary
+proposal (CoM left the field) commits at once; the others go to the feasibility back end, and each env commits
+when its verdict comes back. Back ends:
+
+- `PoolFeasibility` ("tfm" over the bus): the endpoint kinematic check runs here first (~0.1 ms, exactly the
+  pre-check a worker would run, so verdicts are identical); only requests that pass it go to the `Dispatcher`.
+  Every env stays in flight; the actor acts as soon as the pool would otherwise run short of work (pending
+  requests ≤ live workers × max in flight), so inference runs in batches and no worker idles.
+- `LocalFeasibility(check)`: decides in process (`TFM.kinematic_check` for "kinematic"; `TFM.check` for a
+  serial "tfm" actor in tests and debugging).
+
+Rollout layout (one `RolloutBatch` per env per `--segment` consecutive frames; see `pack_segment`):
+
+- fields (once per distinct episode of the segment): "piles" (F, P, 3) float32, "pile_mask" (F, P) bool,
+  "knn" (F, P, 5) int16, "field_id" (F, 1) int64; `field_index` (T,) maps each frame to its field.
+- frames (T, ...): "local_idx" (3, L) int16, "local_rel" (3, L, 3) float32, "proprio" float32, "action" (8,)
+  float32, "action_log_prob" () float32, and the *next* observation and outcome sent explicitly (simplest and
+  safe: no reconstruction across episode or segment boundaries): "next.local_idx", "next.local_rel",
+  "next.proprio", "next.reward" (1,) float32, "next.done" / "next.terminated" / "next.truncated" (1,) bool,
+  "next.accepted" (1,) bool, "next.reason" (1,) int8 (index into REASON_CODES), "next.success" (1,) bool,
+  "next.start_dist" (1,) float32 (m), "next.episode_reward" (1,) float32 (running return, as TorchRL's
+  RewardSum), "next.step_count" (1,) int16 (steps so far, as StepCounter). The field of ("next", ...) is the
+  frame's own field (a done step's next observation is the final one of its episode).
+- policy_version (T,): learner version of the weights each frame was acted with. info: "incarnation" (random per
+  actor process: the learner deduplicates by (actor, incarnation, seq)), "env", "kind", "feasibility".
+
+`unpack_segments` turns a list of same-length segments into the learner's [B, T] TensorDict.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # before numpy is imported: one core per actor process
+
+import argparse  # noqa: E402
+import signal  # noqa: E402
+import sys  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+import zlib  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from actors.mdp import REASON_CODES, PileMDP, State  # noqa: E402
+from common import protocol as P  # noqa: E402
+from common.config import BusConfig, EnvConfig, PolicyConfig  # noqa: E402
+from common.transition import FeasibilityResult  # noqa: E402
+
+FIELD_KEYS = ("piles", "pile_mask", "knn", "field_id")
+"""Per-episode observation entries: sent once per segment and episode in `RolloutBatch.fields`."""
+STEP_OBS = ("local_idx", "local_rel", "proprio")
+"""Per-step observation entries: sent per frame, at t and (as "next.<key>") at t+1."""
+OUTCOME = {  # name → (dtype on the wire, dtype on the learner)
+    "reward": (np.float32, torch.float32), "done": (np.bool_, torch.bool), "terminated": (np.bool_, torch.bool),
+    "truncated": (np.bool_, torch.bool), "accepted": (np.bool_, torch.bool), "reason": (np.int8, torch.int64),
+    "success": (np.bool_, torch.bool), "start_dist": (np.float32, torch.float32),
+    "episode_reward": (np.float32, torch.float32), "step_count": (np.int16, torch.int64),
+}
+"""("next", name) entries of every frame, each of shape (1,)."""
+
+
+# ----- feasibility back ends ------------------------------------------------------------------------------------
+class LocalFeasibility:
+    """Decides in process with `check(request) -> FeasibilityResult`; `poll` returns what `submit` decided."""
+
+    def __init__(self, check):
+        self.check = check
+        self._done: list = []
+        self.submitted = 0
+
+    def submit(self, rid, request) -> None:
+        self.submitted += 1
+        self._done.append((rid, self.check(request)))
+
+    def poll(self, timeout: float = 0.0) -> list:
+        out, self._done = self._done, []
+        return out
+
+    @property
+    def pending(self) -> int:
+        return len(self._done)
+
+    def capacity(self) -> int:
+        return 0
+
+    def stats(self) -> dict:
+        return {"submitted": self.submitted}
+
+
+class PoolFeasibility:
+    """The remote TFM: local endpoint pre-check, then the `Dispatcher` for requests that pass it."""
+
+    def __init__(self, dispatcher, prefilter):
+        self.dispatcher, self.prefilter = dispatcher, prefilter
+        self._local = LocalFeasibility(prefilter)
+        self.remote = 0
+
+    def submit(self, rid, request) -> None:
+        pre = self.prefilter(request)
+        if pre.feasible:  # only the NLP is left to decide: a worker's job
+            self.remote += 1
+            self.dispatcher.submit(rid, request)
+        else:
+            self._local._done.append((rid, pre))
+            self._local.submitted += 1
+
+    def poll(self, timeout: float = 0.0) -> list:
+        local = self._local.poll()
+        return local + self.dispatcher.poll(0.0 if local else timeout)
+
+    @property
+    def pending(self) -> int:
+        return self.dispatcher.pending
+
+    def capacity(self) -> int:
+        """Requests the live workers can hold without idling (solving + queued)."""
+        return len(self.dispatcher.live_workers()) * self.dispatcher.max_in_flight
+
+    def stats(self) -> dict:
+        st = self.dispatcher.stats()
+        st.pop("workers", None)
+        return {**st, "local_rejects": self._local.submitted, "remote": self.remote}
+
+
+# ----- segments on the wire -------------------------------------------------------------------------------------
+def pack_segment(actor_id: str, seq: int, frames: list[dict], info: dict) -> P.RolloutBatch:
+    """One `RolloutBatch` from an env's consecutive frames (dicts made by `Actor._frame`)."""
+    episodes, index = {}, []
+    for f in frames:
+        index.append(episodes.setdefault(f["episode"].field_id, (len(episodes), f["episode"]))[0])
+    eps = [ep for _, ep in episodes.values()]
+    fields = {
+        "piles": np.stack([ep.piles_obs for ep in eps]),
+        "pile_mask": np.stack([ep.pile_mask for ep in eps]),
+        "knn": np.stack([ep.knn for ep in eps]).astype(np.int16),
+        "field_id": np.array([[ep.field_id] for ep in eps], dtype=np.int64),
+    }
+    out = {}
+    for k in STEP_OBS:
+        dt = np.int16 if k == "local_idx" else np.float32
+        out[k] = np.stack([f["obs"][k] for f in frames]).astype(dt)
+        out[f"next.{k}"] = np.stack([f["next"][k] for f in frames]).astype(dt)
+    out["action"] = np.stack([f["action"] for f in frames]).astype(np.float32)
+    out["action_log_prob"] = np.array([f["log_prob"] for f in frames], dtype=np.float32)
+    for k, (dt, _) in OUTCOME.items():
+        out[f"next.{k}"] = np.array([[f[k]] for f in frames], dtype=dt)
+    return P.RolloutBatch(actor_id, seq, np.array([f["version"] for f in frames], dtype=np.int64), out, fields,
+                          np.array(index, dtype=np.int32), info)
+
+
+def unpack_segments(msgs: list[P.RolloutBatch]):
+    """[B, T] TensorDict in TorchRL collector layout (see learner.ppo) from B segments of equal length T.
+
+    Field entries are gathered once from the concatenated fields and shared by the root and ("next", ...).
+    "knn" is int32 (the learner's own working dtype); "policy_version" (B, T) is kept at the root for lag stats."""
+    from tensordict import TensorDict
+
+    T = len(msgs[0].policy_version)
+    if any(len(m.policy_version) != T for m in msgs):
+        raise ValueError("segments of one batch must have the same length")
+    offsets = np.cumsum([0] + [len(m.fields["field_id"]) for m in msgs[:-1]])
+    idx = torch.from_numpy(np.stack([m.field_index.astype(np.int64) + o for m, o in zip(msgs, offsets)]))
+    shared = {}
+    for k in FIELD_KEYS:
+        cat = torch.from_numpy(np.concatenate([m.fields[k] for m in msgs]))
+        shared[k] = (cat.to(torch.int32) if k == "knn" else cat)[idx]
+
+    def frames(name, dtype=None):
+        t = torch.from_numpy(np.stack([m.frames[name] for m in msgs]))
+        return t if dtype is None else t.to(dtype)
+
+    root = {**shared, "action": frames("action"), "action_log_prob": frames("action_log_prob"),
+            "policy_version": torch.from_numpy(np.stack([m.policy_version for m in msgs]).astype(np.int64))}
+    nxt = dict(shared)
+    for k in STEP_OBS:
+        dt = torch.int64 if k == "local_idx" else None
+        root[k], nxt[k] = frames(k, dt), frames(f"next.{k}", dt)
+    for k, (_, dt) in OUTCOME.items():
+        nxt[k] = frames(f"next.{k}", dt)
+    B = len(msgs)
+    return TensorDict({**root, "next": TensorDict(nxt, batch_size=[B, T])}, batch_size=[B, T])
+
+
+# ----- the actor ----------------------------------------------------------------------------------------------------
+@dataclass
+class _Env:
+    state: State
+    obs: dict
+    rng: np.random.Generator
+    frames: list = field(default_factory=list)
+    ep_reward: float = 0.0
+    pending: tuple | None = None  # (proposal, action, log_prob, version) waiting for its verdict
+
+
+class Actor:
+    """N pile environments stepped with one policy; usable in process (tests, debugging) with any back end.
+
+    feasibility: `LocalFeasibility` or `PoolFeasibility`. sink: called with each finished `RolloutBatch`.
+    policy: an actor from `common.policy.make_actor` (weights via `set_weights`)."""
+
+    def __init__(self, env_cfg: EnvConfig, actor_id: str, policy, feasibility, sink, n_envs: int = 8,
+                 segment: int = 64, seed: int = 0, min_batch: int | None = None):
+        if env_cfg.max_piles > 32767:
+            raise ValueError("pile indices travel as int16: max_piles must be < 32768")
+        self.mdp, self.id, self.policy = PileMDP(env_cfg), actor_id, policy
+        self.feas, self.sink, self.segment = feasibility, sink, segment
+        self.min_batch = min_batch or n_envs
+        self.version = -1
+        self.incarnation = int.from_bytes(os.urandom(6), "little")
+        self.seq = 0
+        self.steps = self.episodes = self.inferences = 0
+        self.infer_time = 0.0
+        ss = np.random.SeedSequence([seed, zlib.crc32(actor_id.encode())])
+        self.envs = []
+        for child in ss.spawn(n_envs):
+            rng = np.random.default_rng(child)
+            state = self.mdp.reset(int(rng.integers(2**63 - 1)))
+            self.envs.append(_Env(state, self.mdp.observe(state), rng))
+        torch.manual_seed(int(ss.generate_state(1)[0]))
+
+    def set_weights(self, weights: dict) -> int:
+        """Load an `export_actor_weights` dict; returns and records its version."""
+        from common.policy import load_actor_weights
+
+        self.version = load_actor_weights(self.policy, weights)
+        return self.version
+
+    # ----- one loop ---------------------------------------------------------------------------------------------
+    def step(self, timeout: float = 0.05) -> None:
+        """Act on the envs waiting for an action (when batching them is worth it), then collect verdicts; blocks
+        up to `timeout` s when there is nothing to act on."""
+        ready = self._ready()
+        if self._worth_acting(ready):
+            for i, action, log_prob in zip(ready, *self._infer(ready)):
+                env = self.envs[i]
+                proposal = self.mdp.propose(env.state, action)
+                env.pending = (proposal, action, log_prob, self.version)
+                if proposal.request is None:  # the CoM left the field: nothing to check
+                    self._commit(i, None)
+                else:
+                    self.feas.submit(i, proposal.request)
+        for i, result in self.feas.poll(0.0 if self._worth_acting(self._ready()) else timeout):
+            self._commit(i, result)
+
+    def _ready(self) -> list[int]:
+        return [i for i, e in enumerate(self.envs) if e.pending is None]
+
+    def _worth_acting(self, ready: list[int]) -> bool:
+        """All `min_batch` envs are ready, or the pool would run short of work without new requests."""
+        return bool(ready) and (len(ready) >= self.min_batch or self.feas.pending <= self.feas.capacity())
+
+    def _infer(self, ready: list[int]):
+        from tensordict import TensorDict
+
+        from common.policy import OBS_KEYS
+
+        t0 = time.perf_counter()
+        obs = {k: torch.from_numpy(np.stack([self.envs[i].obs[k] for i in ready])) for k in OBS_KEYS}
+        with torch.no_grad():
+            out = self.policy(TensorDict(obs, batch_size=[len(ready)]))
+        self.infer_time += time.perf_counter() - t0
+        self.inferences += 1
+        return out["action"].numpy(), out["action_log_prob"].numpy()
+
+    def _commit(self, i: int, result: FeasibilityResult | None) -> None:
+        env = self.envs[i]
+        proposal, action, log_prob, version = env.pending
+        env.pending = None
+        step = self.mdp.commit(env.state, proposal, result)
+        nobs = self.mdp.observe(step.state)
+        env.ep_reward += step.reward
+        done = step.terminated or step.truncated
+        env.frames.append({
+            "episode": env.state.episode, "obs": env.obs, "next": nobs, "action": action, "log_prob": log_prob,
+            "version": version, "reward": step.reward, "done": done, "terminated": step.terminated,
+            "truncated": step.truncated, "accepted": step.accepted, "reason": REASON_CODES.index(step.reason),
+            "success": step.success, "start_dist": env.state.episode.start_target_dist,
+            "episode_reward": env.ep_reward, "step_count": step.state.step,
+        })  # fmt: skip
+        self.steps += 1
+        if done:
+            self.episodes += 1
+            env.state = self.mdp.reset(int(env.rng.integers(2**63 - 1)))
+            env.obs, env.ep_reward = self.mdp.observe(env.state), 0.0
+        else:
+            env.state, env.obs = step.state, nobs
+        if len(env.frames) >= self.segment:
+            info = {"incarnation": self.incarnation, "env": i, "kind": self.mdp.cfg.kind,
+                    "feasibility": self.mdp.cfg.feasibility}
+            self.sink(pack_segment(self.id, self.seq, env.frames, info))
+            self.seq += 1
+            env.frames = []
+
+    @property
+    def in_flight(self) -> int:
+        return sum(e.pending is not None for e in self.envs)
+
+
+# ----- process ------------------------------------------------------------------------------------------------------
+class WeightsFollower:
+    """The learner's weights as an actor sees them: `first` asks the learner's queryable (retried until it
+    answers: late joiners get the current version), `newest` returns the newest put since the last call (the
+    subscription keeps only one: RingChannel(1)), or None."""
+
+    def __init__(self, bus, run: str):
+        self.bus, self.key_latest = bus, P.keys.latest_weights(run)
+        self.sub = bus.subscribe_latest(P.keys.weights(run))
+
+    def first(self, stop: threading.Event, timeout: float = 2.0, period: float = 0.5) -> P.Weights | None:
+        while not stop.is_set():
+            for reply in self.bus.get(self.key_latest, timeout=timeout):
+                if reply.ok is not None:
+                    try:
+                        return P.decode(reply.ok.payload.to_bytes(), expect=P.Weights)
+                    except P.ProtocolError as e:
+                        print(f"[actor] bad weights reply: {e}", file=sys.stderr, flush=True)
+            stop.wait(period)
+        return None
+
+    def newest(self) -> P.Weights | None:
+        sample = self.sub.try_recv()
+        return None if sample is None else P.decode(sample.payload.to_bytes(), expect=P.Weights)
+
+
+class _Rates:
+    """Per-period differences of counters, for metrics."""
+
+    def __init__(self):
+        self.t, self.last = time.monotonic(), {}
+
+    def __call__(self, counters: dict) -> dict:
+        now = time.monotonic()
+        dt = max(now - self.t, 1e-9)
+        out = {f"{k}_s": (v - self.last.get(k, 0)) / dt for k, v in counters.items()}
+        self.t, self.last = now, dict(counters)
+        return out
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    b = BusConfig()
+    p = argparse.ArgumentParser(prog="python -m actors.actor", description=__doc__.split("\n\n")[0])
+    p.add_argument("--endpoint", default=b.endpoint, help="router endpoint (default %(default)s)")
+    p.add_argument("--run", default=b.run, help="run name (key prefix hexapod/<run>/)")
+    p.add_argument("--id", required=True, help="actor id, unique in the run")
+    p.add_argument("--envs", type=int, default=8, help="environments stepped by this actor")
+    p.add_argument("--env", default="E1", choices=["E1", "E2", "E3", "E4"], help="terrain kind")
+    p.add_argument("--piles", type=int, default=600, help="piles per field")
+    p.add_argument("--feasibility", default="tfm", choices=["tfm", "kinematic"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--segment", type=int, default=64, help="frames per env per RolloutBatch")
+    p.add_argument("--max-episode-steps", type=int, default=0, help="episode cap (0: the environment's 300)")
+    p.add_argument("--metrics-period", type=float, default=b.metrics_period, help="seconds between metrics")
+    p.add_argument("--set", nargs="*", default=[], metavar="policy.FIELD=VALUE",
+                   help="PolicyConfig overrides, as the learner's (ppo.* entries are ignored here)")
+    p.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
+    a = p.parse_args(argv)
+    P.keys.rollouts(a.run, a.id)  # validate names before building anything
+    return a
+
+
+def _stop_event() -> threading.Event:
+    """Set by SIGTERM / SIGINT, or when the launcher named in HEXAPOD_PARENT_PID is gone (checked by callers)."""
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def parent_gone() -> bool:
+    """True when this process was started by a launcher (HEXAPOD_PARENT_PID) that no longer is its parent."""
+    pid = os.environ.get("HEXAPOD_PARENT_PID")
+    return bool(pid) and os.getppid() != int(pid)
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    torch.set_num_threads(1)
+    stop = _stop_event()
+    from common.bus import open_session
+    from common.policy import make_actor
+    from deploy.serial import _overrides
+    from feasibility_workers.tfm import TFM
+
+    policy_cfg = PolicyConfig(**_overrides(a.set)["policy"])
+    over = {"max_steps": a.max_episode_steps} if a.max_episode_steps else {}
+    env_cfg = EnvConfig(kind=a.env, n_piles=a.piles, feasibility=a.feasibility, **over)
+    tfm = TFM(env_cfg.robot, env_cfg.tfm)
+    with open_session(a.endpoint, path=a.config) as bus:
+        weights = WeightsFollower(bus, a.run)
+        first = weights.first(stop)
+        if first is None:
+            return 0
+        pub = bus.publisher(P.keys.rollouts(a.run, a.id))  # congestion control BLOCK: experience is never dropped
+        dispatcher = None
+        if a.feasibility == "tfm":
+            from actors.dispatcher import Dispatcher
+
+            dispatcher = Dispatcher(bus, a.run)
+            feas = PoolFeasibility(dispatcher, tfm.kinematic_check)
+        else:
+            feas = LocalFeasibility(tfm.kinematic_check)
+        actor = Actor(env_cfg, a.id, make_actor(policy_cfg), feas, lambda m: pub.put(P.encode(m)), a.envs,
+                      a.segment, seed=a.seed * 1_000_003 + first.version)  # fresh episodes after a resume
+        actor.set_weights(first.state)
+        print(f"[actor {a.id}] {a.envs} envs on {a.env}/{a.piles}, {a.feasibility}; weights v{actor.version}",
+              flush=True)
+        rates, t_metrics = _Rates(), time.monotonic()
+        while not stop.is_set() and not parent_gone():
+            w = weights.newest()  # loaded between inference batches; a lower version: the learner restarted
+            if w is not None and w.version != actor.version:
+                actor.set_weights(w.state)
+            actor.step()
+            if time.monotonic() - t_metrics >= a.metrics_period:
+                t_metrics = time.monotonic()
+                _publish_metrics(bus, a, actor, feas, rates)
+        if dispatcher is not None:
+            dispatcher.close()
+    print(f"[actor {a.id}] stopped after {actor.steps} steps, {actor.seq} segments", flush=True)
+    return 0
+
+
+def _publish_metrics(bus, a, actor: Actor, feas, rates: _Rates) -> None:
+    st = feas.stats()
+    counters = {"env_steps": actor.steps, "episodes": actor.episodes, "segments": actor.seq,
+                "feasibility_requests": st.get("remote", st.get("submitted", 0)), "infer_time": actor.infer_time,
+                "inferences": actor.inferences}
+    values = {**rates(counters), "env_steps": actor.steps, "version": actor.version, "in_flight": actor.in_flight,
+              "pool_pending": feas.pending, **{f"dispatcher_{k}": v for k, v in st.items()}}
+    values["infer_share"] = values.pop("infer_time_s")
+    try:
+        bus.put(P.keys.metrics(a.run, "actor", a.id), P.encode(P.Metrics("actor", a.id, time.time(), values)),
+                block=False)
+    except Exception as e:  # metrics are best effort
+        print(f"[actor {a.id}] metrics put failed: {e}", file=sys.stderr, flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

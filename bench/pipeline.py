@@ -1,0 +1,169 @@
+"""The whole training pipeline, measured in one run (`python -m bench.pipeline`, ~5 min with the defaults).
+
+1. The feasibility pool alone (bench.pool's replay of fixed requests, no learner competing): pool_w1_req_s,
+   pool_w2_req_s.
+2. deploy.serial (one process: envs + in-process TFM + PPO) for --steps env steps: serial_steps_s.
+3. deploy.local with 1 and 2 workers (router in the launcher, learner, --actors actors) for the same steps and
+   PPO settings: local_w1_steps_s, local_w2_steps_s; from the w2 run, busy_fraction_w2 (share of the workers'
+   wall time spent serving requests, from their metrics) and cpu_share (CPU seconds per role from
+   /proc/<pid>/stat; "router" is the launcher process, which runs the router). Busy fraction is wall time per
+   request (decode + TFM + reply) over wall time: a worker waiting for a core counts as busy, so compare it with
+   worker_cpu_fraction_w2 (CPU seconds per worker per second).
+
+Every steps/s is steady-state *training* throughput: env steps trained on between the first and the last PPO
+update divided by the time between them (from TensorBoard event times for serial, from the learner for local),
+so start-up (imports, TFM builds) and the first batch are excluded and serial and local are comparable. The
+policy starts from --set (default: nearest-pile footholds and small steps, so that ~40 % of proposals reach the
+NLP; with the plain initialisation ~2 % do and the pool hardly matters). `other_load_cores` is CPU used on the
+machine by processes outside the bench during each phase. The last line is JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+from bench.pool import _machine_busy, bench as pool_bench, make_requests
+from common.bus import free_endpoint, router
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+POLICY_SET = ["policy.init_selector_loc=-1.2", "policy.init_log_std=-1.6"]
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _run(cmd: list[str], timeout: float) -> tuple[float, float]:
+    """Run `python -m ...`; (wall s, cores used on the machine by other programs meanwhile). Our own CPU is the
+    child's and its descendants' (all reaped: RUSAGE_CHILDREN). Raises on a non-zero exit."""
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    t0, busy0, ours0 = time.perf_counter(), _machine_busy(), _children_cpu()
+    r = subprocess.run([sys.executable, "-m", *cmd], env=env, capture_output=True, text=True, timeout=timeout)
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[:1])} exited {r.returncode}:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}")
+    wall = time.perf_counter() - t0
+    other = (_machine_busy() - busy0) - (_children_cpu() - ours0)
+    return wall, max(0.0, other / wall)
+
+
+def _events(run_dir: str, tag: str) -> list:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = []
+    for f in os.listdir(run_dir):
+        if f.startswith("events.out.tfevents"):
+            ea = EventAccumulator(os.path.join(run_dir, f), size_guidance={"scalars": 0})
+            ea.Reload()
+            events += ea.Scalars(tag)
+    return sorted(events, key=lambda e: e.wall_time)
+
+
+def _values(run_dir: str, tag: str) -> list[float]:
+    return [e.value for e in _events(run_dir, tag)]
+
+
+def _event_rate(run_dir: str, tag: str = "loss/policy") -> float:
+    """(last step - first step) / (last wall time - first wall time) of a TensorBoard scalar."""
+    events = _events(run_dir, tag)
+    return (events[-1].step - events[0].step) / (events[-1].wall_time - events[0].wall_time)
+
+
+def measure_pool(n_requests: int, concurrency: int) -> dict:
+    requests = make_requests(n_requests)
+    endpoint = free_endpoint()
+    out = {}
+    with router(endpoint):
+        for m in (1, 2):
+            out[m] = r = pool_bench(endpoint, m, requests, concurrency)
+            print(f"[pipeline] pool w{m}: {r['req_s']:.1f} req/s (other load {r['other_load_cores']:.2f} cores)",
+                  flush=True)
+    return out
+
+
+def measure_serial(a, tmp: str) -> dict:
+    cmd = ["deploy.serial", "--feasibility", "tfm", "--env", a.env, "--total-steps", str(a.steps),
+           "--frames-per-batch", str(a.frames_per_batch), "--num-envs", str(a.envs), "--logdir", tmp,
+           "--name", "serial", "--quiet", "--threads", str(a.serial_threads), "--set", *a.set]
+    wall, other = _run(cmd, timeout=1200)
+    rate = _event_rate(os.path.join(tmp, "serial"))
+    print(f"[pipeline] serial: {rate:.1f} steps/s ({wall:.0f} s wall, other load {other:.2f} cores)", flush=True)
+    return {"steps_s": rate, "wall_s": wall, "other_load_cores": other}
+
+
+def measure_local(a, tmp: str, workers: int) -> dict:
+    name = f"local_w{workers}"
+    cmd = ["deploy.local", "--feasibility", "tfm", "--env", a.env, "--actors", str(a.actors), "--workers",
+           str(workers), "--envs-per-actor", str(a.envs), "--total-steps", str(a.steps), "--frames-per-batch",
+           str(a.frames_per_batch), "--logdir", tmp, "--name", name, "--quiet", "--set", *a.set]
+    wall, other = _run(cmd, timeout=1200)
+    s = json.load(open(os.path.join(tmp, name, "local_summary.json")))
+    st = s["steady"]
+    print(f"[pipeline] local w{workers}: {st['train_steps_s']:.1f} steps/s, workers busy "
+          f"{st['busy_fraction']:.2f}, cores {json.dumps({k: round(v, 2) for k, v in st['cores'].items()})}",
+          flush=True)
+    nlp = [sum(v) for v in zip(*(_values(os.path.join(tmp, name), f"feasibility/{r}")
+                                 for r in ("ok", "dynamics", "time_limit")))]
+    return {"steps_s": st["train_steps_s"], "busy_fraction": st["busy_fraction"], "cpu_s": st["cpu_s"],
+            "cores": st["cores"], "cpu_share": st["cpu_share"], "wall_s": wall, "nlp_share": sum(nlp) / len(nlp),
+            "dropped_lag": s["learner"].get("dropped_lag"), "other_load_cores": other}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.pipeline", description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, default=6144, help="env steps per serial / local run")
+    p.add_argument("--frames-per-batch", type=int, default=1024, help="frames per PPO update (PPO otherwise default)")
+    p.add_argument("--actors", type=int, default=1, help="actor processes of the local runs")
+    p.add_argument("--envs", type=int, default=8, help="envs per actor (and of the serial run)")
+    p.add_argument("--env", default="E1")
+    p.add_argument("--pool-requests", type=int, default=400)
+    p.add_argument("--concurrency", type=int, default=16, help="requests outstanding in the pool replay")
+    p.add_argument("--serial-threads", type=int, default=1,
+                   help="torch threads of deploy.serial (0: torch's default; the local learner uses 1)")
+    p.add_argument("--set", nargs="*", default=POLICY_SET, metavar="SECTION.FIELD=VALUE",
+                   help="initial policy / PPO overrides for serial and local runs (default %(default)s)")
+    a = p.parse_args(argv)
+    t0 = time.perf_counter()
+    pool = measure_pool(a.pool_requests, a.concurrency)
+    with tempfile.TemporaryDirectory(prefix="bench_pipeline_") as tmp:
+        serial = measure_serial(a, tmp)
+        local = {m: measure_local(a, tmp, m) for m in (1, 2)}
+    w1, w2 = local[1], local[2]
+    out = {
+        "pool_w1_req_s": round(pool[1]["req_s"], 1), "pool_w2_req_s": round(pool[2]["req_s"], 1),
+        "serial_steps_s": round(serial["steps_s"], 1),
+        "local_w1_steps_s": round(w1["steps_s"], 1), "local_w2_steps_s": round(w2["steps_s"], 1),
+        "busy_fraction_w2": round(w2["busy_fraction"], 3),
+        "cpu_share": {k: round(v, 3) for k, v in w2["cpu_share"].items()},
+        "cores_w2": {k: round(v, 3) for k, v in w2["cores"].items()},
+        "ratio_pool_w2_w1": round(pool[2]["req_s"] / pool[1]["req_s"], 3),
+        "ratio_local_w2_w1": round(w2["steps_s"] / w1["steps_s"], 3),
+        "ratio_local_w2_serial": round(w2["steps_s"] / serial["steps_s"], 3),
+        "ratio_local_w1_serial": round(w1["steps_s"] / serial["steps_s"], 3),
+        "ratio_local_w2_steps_pool_w2_req": round(w2["steps_s"] / pool[2]["req_s"], 3),
+        "worker_cpu_fraction_w2": round(w2["cores"]["worker"] / 2, 3),
+        "nlp_share_w2": round(w2["nlp_share"], 3),
+        "dropped_lag_frames": {1: w1["dropped_lag"], 2: w2["dropped_lag"]},
+        "other_load_cores": {"pool_w1": round(pool[1]["other_load_cores"], 2),
+                             "pool_w2": round(pool[2]["other_load_cores"], 2),
+                             "serial": round(serial["other_load_cores"], 2),
+                             "local_w1": round(w1["other_load_cores"], 2),
+                             "local_w2": round(w2["other_load_cores"], 2)},
+        "settings": {"steps": a.steps, "frames_per_batch": a.frames_per_batch, "actors": a.actors, "envs": a.envs,
+                     "env": a.env, "set": a.set, "serial_threads": a.serial_threads,
+                     "pool_requests": a.pool_requests, "concurrency": a.concurrency},
+        "bench_wall_s": round(time.perf_counter() - t0, 1), "load_avg_1min": round(os.getloadavg()[0], 2),
+    }
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,288 @@
+"""Run the whole training service on this machine (`python -m deploy.local --actors 2 --workers 2`).
+
+The launcher runs the Zenoh router itself (loopback, a free port unless --endpoint), then starts the learner,
+N actors and M feasibility workers as separate processes (none with --feasibility kinematic: the actors then
+check endpoint kinematics themselves), and prints one progress line per learner update (steps, env and training
+steps/s, success rate and reward over the last 100 episodes, workers alive and busy, policy lag, ETA).
+
+Default --total-steps is 200 000: a fifth of the paper's 1M, enough for the success rate to move on E1, and
+finite: about half an hour to an hour on a 2-core machine (bench.pipeline measured 90–140 trained steps/s with 2
+workers). Child logs go to <logdir>/<name>/logs/, TensorBoard events and checkpoint.pt to <logdir>/<name>/;
+--resume continues that checkpoint. At exit the launcher writes
+<logdir>/<name>/local_summary.json (exit codes, pids, CPU seconds per role, the steady-state window between the
+learner's first and last update: training steps/s, worker busy fraction, CPU per role).
+
+Ctrl-C or SIGTERM: actors, then the learner (it finishes its update and writes a final checkpoint), then the
+workers are stopped; exit 0. A second Ctrl-C kills them at once. A worker or actor that dies is reported with
+the end of its log and the run goes on without it (it stops, exit 1, when no actor or, with tfm, no worker is
+left); if the learner dies the run stops with exit 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import queue
+import re
+import signal
+import sys
+import time
+
+from common import protocol as P
+from common.bus import free_endpoint, router
+from common.config import TrainConfig
+from deploy.procs import Child, stop_in_order
+
+STOP_TIMEOUT = {"actor": 20.0, "learner": 300.0, "worker": 20.0}
+"""Seconds each role gets to stop after SIGTERM (the learner may be inside an update) before SIGKILL."""
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    d = TrainConfig()
+    p = argparse.ArgumentParser(prog="python -m deploy.local", description=__doc__.split("\n\n")[0])
+    p.add_argument("--actors", type=int, default=2, help="actor processes")
+    p.add_argument("--workers", type=int, default=2, help="feasibility worker processes (tfm only)")
+    p.add_argument("--envs-per-actor", type=int, default=8)
+    p.add_argument("--total-steps", type=int, default=200_000, help="env steps to train on (default %(default)s)")
+    p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"])
+    p.add_argument("--piles", type=int, default=d.n_piles)
+    p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"])
+    p.add_argument("--logdir", default=d.logdir)
+    p.add_argument("--name", default=d.name, help="run name (default <env>_<feasibility>_<piles>_s<seed>)")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--endpoint", default=None, help="router endpoint to listen on (default: a free loopback port)")
+    p.add_argument("--segment", type=int, default=64, help="frames per env per rollout message")
+    p.add_argument("--frames-per-batch", type=int, default=d.frames_per_batch)
+    p.add_argument("--max-policy-lag", type=int, default=2)
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    p.add_argument("--max-episode-steps", type=int, default=0, help="episode cap (0: the environment's 300)")
+    p.add_argument("--epochs", type=int, default=None, help="override PPOConfig.ppo_epochs")
+    p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
+    p.add_argument("--learner-threads", type=int, default=1,
+                   help="torch threads of the learner (0: torch's default). Default 1: with actors and workers "
+                        "busy on the other cores, 2 OpenMP threads made an update 30x slower on 2 cores")
+    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="PolicyConfig / PPOConfig overrides for the learner and actors, as deploy.serial's")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    a = p.parse_args(argv)
+    a.name = a.name or f"{a.env}_{a.feasibility}_{a.piles}_s{a.seed}"
+    a.run = re.sub(r"[^A-Za-z0-9_.-]", "_", a.name)
+    a.logdir = os.path.abspath(a.logdir)
+    if a.actors < 1:
+        p.error("--actors must be at least 1")
+    return a
+
+
+def make_children(a: argparse.Namespace, endpoint: str) -> list[Child]:
+    run_dir = os.path.join(a.logdir, a.name)
+    logs = os.path.join(run_dir, "logs")
+    common = ["--endpoint", endpoint, "--run", a.run]
+    env = ["--env", a.env, "--piles", str(a.piles), "--feasibility", a.feasibility]
+    learner = ["learner.learner", *common, *env, "--total-steps", str(a.total_steps), "--logdir", a.logdir,
+               "--name", a.name, "--seed", str(a.seed), "--frames-per-batch", str(a.frames_per_batch),
+               "--max-policy-lag", str(a.max_policy_lag), "--checkpoint-every", str(a.checkpoint_every),
+               "--threads", str(a.learner_threads)]
+    learner += ["--resume"] * a.resume
+    over = ["--set", *a.set] if a.set else []
+    learner += over
+    for flag, v in (("--epochs", a.epochs), ("--mini-batch", a.mini_batch)):
+        learner += [flag, str(v)] if v else []
+    out = [Child("learner", "learner", learner, os.path.join(logs, "learner.log"))]
+    for i in range(a.actors):
+        cmd = ["actors.actor", *common, *env, "--id", f"a{i}", "--envs", str(a.envs_per_actor),
+               "--seed", str(a.seed * 1000 + i), "--segment", str(a.segment),
+               "--max-episode-steps", str(a.max_episode_steps), *over]
+        out.append(Child(f"actor a{i}", "actor", cmd, os.path.join(logs, f"actor_a{i}.log")))
+    for i in range(a.workers if a.feasibility == "tfm" else 0):
+        cmd = ["feasibility_workers.worker", *common, "--id", f"w{i}"]
+        out.append(Child(f"worker w{i}", "worker", cmd, os.path.join(logs, f"worker_w{i}.log")))
+    return out
+
+
+class Monitor:
+    """Learner metrics/status and worker metrics from the bus (callbacks enqueue; `drain` on the main thread)."""
+
+    def __init__(self, bus, run: str):
+        from zenoh.handlers import Callback
+
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
+        self.learner: dict = {}
+        self.learner_state = ""
+        self.workers: dict[str, dict] = {}
+        self.busy = {"busy_s": 0.0, "window_s": 0.0, "counting": False}
+        put = lambda s: self.events.put(s.payload.to_bytes())  # noqa: E731
+        bus.subscriber(P.keys.metrics(run), Callback(put))
+        bus.subscriber(P.keys.status(run), Callback(put))
+
+    def drain(self) -> None:
+        while True:
+            try:
+                m = P.decode(self.events.get_nowait(), expect=(P.Metrics, P.Status))
+            except queue.Empty:
+                return
+            except P.ProtocolError:
+                continue
+            if isinstance(m, P.Status):
+                if m.role == "learner":
+                    self.learner_state = m.state
+                    self.learner.update(m.detail)
+            elif m.role == "learner":
+                self.learner = m.values
+            elif m.role == "worker":
+                self.workers[m.id] = {**m.values, "_t": time.monotonic()}
+                if self.busy["counting"]:
+                    w = float(m.values.get("window", 0.0))
+                    self.busy["busy_s"] += float(m.values.get("busy_fraction", 0.0)) * w
+                    self.busy["window_s"] += w
+
+    def worker_busy(self) -> float:
+        fresh = [w for w in self.workers.values() if time.monotonic() - w["_t"] < 3.0]
+        return sum(w.get("busy_fraction", 0.0) for w in fresh) / len(fresh) if fresh else float("nan")
+
+
+def fmt_eta(seconds: float) -> str:
+    if not math.isfinite(seconds) or seconds < 0:
+        return "?"
+    s = int(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def progress_line(a, mon: Monitor, children: list[Child]) -> str:
+    m = mon.learner
+    steps, rate = int(m.get("env_steps", 0)), m.get("train_steps_s") or m.get("env_steps_s") or 0.0
+    eta = (a.total_steps - steps) / rate if rate else float("inf")
+    workers = [c for c in children if c.role == "worker"]
+    pool = (f"workers {sum(c.alive for c in workers)}/{len(workers)} busy {mon.worker_busy():.2f}" if workers
+            else "kinematic (no workers)")
+    succ, rew = m.get("success_rate"), m.get("episode_reward")
+    return (f"[local] upd {int(m.get('updates', 0)):4d} | steps {steps}/{a.total_steps} | "
+            f"env {m.get('env_steps_s', 0.0):.0f}/s train {m.get('train_steps_s') or 0.0:.0f}/s | "
+            f"succ {succ if succ is not None else float('nan'):.2f} rew {rew if rew is not None else float('nan'):.1f} "
+            f"({int(m.get('episodes', 0))} ep) | {pool} | lag {m.get('policy_lag_mean') or float('nan'):.2f} | "
+            f"ETA {fmt_eta(eta)}")
+
+
+class _Signals:
+    def __init__(self):
+        self.count = 0
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum, frame):
+        self.count += 1
+        if self.count == 1:
+            print(f"\n[local] {signal.Signals(signum).name}: stopping (again to kill)", flush=True)
+
+
+def supervise(a, children: list[Child], mon: Monitor, sig: _Signals, window: dict) -> tuple[int, str]:
+    """Until the learner ends, a signal, or no actor/worker is left: (exit code, reason)."""
+    shown = {"upd": -1, "t": time.monotonic()}
+    while not sig.count:
+        time.sleep(0.5)
+        exited = [c for c in children if c.returncode is not None and not c.reported]
+        mon.drain()  # after the exit check: a learner's last metrics arrive before its exit is seen
+        for c in children:
+            c.sample_cpu()
+        if int(mon.learner.get("updates", 0) or 0) >= 1 and "t0" not in window:  # steady window: first update on
+            window.update(t0=time.monotonic(), cpu0=_cpu(children))
+            mon.busy["counting"] = True
+        _progress(a, mon, children, shown)
+        for c in exited:
+            c.reported = True
+            if c.role == "learner":
+                ok = c.returncode == 0
+                print(f"[local] learner {'finished' if ok else f'died (exit {c.returncode})'}"
+                      f"{'' if ok else chr(10) + c.tail()}", flush=True)
+                return (0, f"learner {mon.learner_state or 'exited'}") if ok else (1, "learner died")
+            print(f"[local] {c.name} died (exit {c.returncode}); the run goes on without it\n{c.tail()}", flush=True)
+        for role in ("actor", "worker"):
+            group = [c for c in children if c.role == role]
+            if group and not any(c.alive for c in group):
+                return 1, f"no {role} left"
+    return 0, "interrupted"
+
+
+def _progress(a, mon: Monitor, children: list[Child], shown: dict) -> None:
+    """A line per learner update, and one every 30 s meanwhile."""
+    upd = int(mon.learner.get("updates", 0) or 0)
+    if not a.quiet and (upd != shown["upd"] or time.monotonic() - shown["t"] > 30):
+        print(progress_line(a, mon, children) if mon.learner else "[local] waiting for the learner", flush=True)
+        shown.update(upd=upd, t=time.monotonic())
+
+
+def _cpu(children: list[Child]) -> dict[str, float]:
+    """CPU seconds per role so far; the router runs in this launcher, so "router" is the launcher's own."""
+    out = {"router": time.process_time()}
+    for c in children:
+        out[c.role] = out.get(c.role, 0.0) + c.sample_cpu()
+    return out
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    run_dir = os.path.join(a.logdir, a.name)
+    os.makedirs(run_dir, exist_ok=True)
+    endpoint = a.endpoint or free_endpoint()
+    sig = _Signals()
+    t_start, window = time.monotonic(), {}
+    with router(endpoint) as hub:
+        mon = Monitor(hub, a.run)
+        children = make_children(a, endpoint)
+        print(f"[local] router on {endpoint}, run {a.run!r}; logs in {os.path.join(run_dir, 'logs')}", flush=True)
+        if a.feasibility == "kinematic":
+            print("[local] feasibility kinematic: the actors check endpoint kinematics themselves, no workers",
+                  flush=True)
+        print(f"[local] TensorBoard: tensorboard --logdir {a.logdir}", flush=True)
+        try:
+            for c in sorted(children, key=lambda c: c.role != "worker"):  # workers first: slowest to build
+                try:
+                    c.start()
+                    print(f"[local] started {c.name} (pid {c.pid})", flush=True)
+                except OSError as e:
+                    print(f"[local] could not start {c.name}: {e}", flush=True)
+                    if c.role == "learner":
+                        raise
+            children = [c for c in children if c.popen is not None]
+            code, reason = supervise(a, children, mon, sig, window)
+        finally:
+            mon.drain()
+            mon.busy["counting"] = False
+            end = {"t1": time.monotonic(), "cpu1": _cpu(children)}
+            by_role = lambda r: [c for c in children if c.role == r]  # noqa: E731
+            stop_in_order([(by_role(r), STOP_TIMEOUT[r]) for r in ("actor", "learner", "worker")],
+                          force=lambda: sig.count > 1)
+            mon.drain()
+    summary = _summary(a, endpoint, children, mon, window, end, code, reason, time.monotonic() - t_start)
+    with open(os.path.join(run_dir, "local_summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    learner = next(c for c in children if c.role == "learner")
+    print(f"[local] {reason}; exit {code} (learner exit {learner.returncode}); summary "
+          f"{os.path.join(run_dir, 'local_summary.json')}", flush=True)
+    return code
+
+
+def _summary(a, endpoint, children, mon: Monitor, window, end, code, reason, wall) -> dict:
+    cpu_total = _cpu(children)
+    out = {"name": a.name, "run": a.run, "endpoint": endpoint, "exit_code": code, "reason": reason, "wall_s": wall,
+           "feasibility": a.feasibility, "actors": a.actors, "workers": sum(c.role == "worker" for c in children),
+           "children": {c.name: {"role": c.role, "pid": c.pid, "exit_code": c.returncode, "cpu_s": c.cpu_s}
+                        for c in children},
+           "cpu_s": cpu_total, "learner": mon.learner, "learner_state": mon.learner_state}
+    if "t0" in window:
+        dt = max(end["t1"] - window["t0"], 1e-9)
+        cpu = {r: end["cpu1"].get(r, 0.0) - window["cpu0"].get(r, 0.0) for r in end["cpu1"]}
+        total = sum(cpu.values()) or 1.0
+        out["steady"] = {
+            "wall_s": dt, "cpu_s": cpu, "cores": {r: v / dt for r, v in cpu.items()},
+            "cpu_share": {r: v / total for r, v in cpu.items()},
+            "busy_fraction": (mon.busy["busy_s"] / mon.busy["window_s"]) if mon.busy["window_s"] else None,
+            "train_steps_s": mon.learner.get("train_steps_s"),
+        }
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())

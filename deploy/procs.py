@@ -1,0 +1,143 @@
+"""Child processes of a launcher: start (`sys.executable -m ...`, a fresh interpreter: never a fork of a process
+holding a Zenoh session), log to a file, sample CPU time, stop in order.
+
+Children stay in the launcher's process group, so a terminal's Ctrl-C or hang-up reaches them too (each stops
+cleanly on SIGINT/SIGTERM). Each child runs through this module's bootstrap,
+
+    python -m deploy.procs MODULE [ARGS...]
+
+which asks Linux to send it SIGTERM when the launcher dies (prctl PR_SET_PDEATHSIG, even after a SIGKILL of the
+launcher) and then runs `python -m MODULE ARGS...` in the same interpreter. Children also get
+HEXAPOD_PARENT_PID (the actor and learner check it too, where prctl is unavailable).
+"""
+
+from __future__ import annotations
+
+import os
+import runpy
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a live (or not yet reaped) process, from /proc/<pid>/stat; None if gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            parts = f.read().rsplit(")", 1)[1].split()
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return None
+    return (int(parts[11]) + int(parts[12])) / CLK_TCK
+
+
+@dataclass
+class Child:
+    """One named component (role "learner", "actor" or "worker") of the run."""
+
+    name: str
+    role: str
+    cmd: list[str]
+    log_path: str
+    popen: subprocess.Popen | None = None
+    cpu_s: float = 0.0
+    """Latest CPU-time sample (it stays at the last value seen alive)."""
+    started: float = 0.0
+    reported: bool = False
+    """Its exit has been reported by the supervisor."""
+    marks: dict = field(default_factory=dict)
+
+    def start(self) -> "Child":
+        env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                   HEXAPOD_PARENT_PID=str(os.getpid()), PYTHONUNBUFFERED="1")
+        os.makedirs(os.path.dirname(self.log_path), exist_ok=True)
+        with open(self.log_path, "ab") as log:
+            self.popen = subprocess.Popen([sys.executable, "-m", "deploy.procs", *self.cmd], stdout=log,
+                                          stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+        self.started = time.monotonic()
+        return self
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    @property
+    def alive(self) -> bool:
+        return self.popen is not None and self.popen.poll() is None
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.popen is None else self.popen.poll()
+
+    def sample_cpu(self) -> float:
+        if self.popen is not None:
+            v = cpu_seconds(self.pid)
+            if v is not None:
+                self.cpu_s = v
+        return self.cpu_s
+
+    def signal(self, sig: int) -> None:
+        if self.alive:
+            try:
+                self.popen.send_signal(sig)
+            except ProcessLookupError:
+                pass
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            with open(self.log_path, "rb") as f:
+                f.seek(max(0, os.path.getsize(self.log_path) - 8192))
+                lines = f.read().decode(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join("    " + line for line in lines[-n:])
+
+
+def stop_in_order(groups: list[tuple[list[Child], float]], force=lambda: False, log=print) -> None:
+    """SIGTERM each group in turn and wait up to its timeout (s); SIGKILL what is left of it. `force()` true:
+    kill everything at once."""
+    for children, timeout in groups:
+        children = [c for c in children if c.popen is not None]
+        for c in children:
+            c.sample_cpu()
+            c.signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout
+        while any(c.alive for c in children) and time.monotonic() < deadline and not force():
+            time.sleep(0.1)
+        for c in children:
+            if c.alive:
+                log(f"[local] {c.name} did not stop in {timeout:.0f} s: killed")
+                c.popen.kill()
+            c.popen.wait()
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> None:
+    """Get `sig` when the parent process exits (Linux prctl PR_SET_PDEATHSIG; a no-op elsewhere)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    expected = os.environ.get("HEXAPOD_PARENT_PID")
+    if expected and os.getppid() != int(expected):  # the launcher died before prctl took effect
+        os.kill(os.getpid(), sig)
+
+
+def main(argv: list[str]) -> None:
+    """Bootstrap of a launcher's child: `python -m deploy.procs MODULE [ARGS...]`."""
+    if not argv or argv[0].startswith("-"):
+        raise SystemExit("usage: python -m deploy.procs MODULE [ARGS...]")
+    die_with_parent()
+    sys.argv = [argv[0], *argv[1:]]
+    runpy.run_module(argv[0], run_name="__main__", alter_sys=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

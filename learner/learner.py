@@ -1,0 +1,469 @@
+"""The learner process: rollouts in over Zenoh, PPO updates, weights out.
+
+    python -m learner.learner --endpoint tcp/127.0.0.1:7447 --run RUN --total-steps 200000 --name NAME
+
+- Weights: a queryable on `keys.latest_weights` answers the current `Weights` (late-joining actors); after
+  every update the new version is put on `keys.weights` (actors keep only the newest, RingChannel(1)).
+- Rollouts: a callback subscriber on `keys.rollouts(run)` appends the raw payloads to an unbounded FIFO (never
+  drops, never blocks Zenoh's thread during an update); the main loop decodes them, drops duplicates by
+  (actor, incarnation, seq), and counts and reports gaps (`Inbox`).
+- Batches: segments are buffered by length T; once `--frames-per-batch` frames (B = frames / T rows) are there,
+  segments whose oldest frame is more than `--max-policy-lag` versions behind the learner are dropped (a segment
+  is the unit: the [B, T] layout needs whole rows) and the newest B rows are assembled
+  (`actors.actor.unpack_segments`) and given to `PPOLearner.update`.
+- TensorBoard under <logdir>/<name>/: every scalar of deploy.serial (same tags), plus perf/env_steps_s (actors'
+  collection rate), perf/feasibility_requests_s, pool/solve_p50_s, pool/solve_p95_s, pool/workers_alive,
+  pool/busy_fraction, pool/in_flight (from worker and actor metrics), rollout/policy_lag_{min,mean,max},
+  rollout/{received_frames,dropped_lag,duplicates,gaps}. Checkpoints (atomic) every --checkpoint-every updates and at
+  exit; --resume continues from <logdir>/<name>/checkpoint.pt.
+- Metrics (`keys.metrics(run, "learner", "learner")`, ~1 s) and Status ("ready", "done", "stopped") for the
+  launcher. After --total-steps env steps have been trained on: final checkpoint, status "done", exit 0.
+  SIGTERM/SIGINT: finish the running update, checkpoint, status "stopped", exit 0.
+"""
+
+from __future__ import annotations
+
+import os
+
+# As deploy.serial (see there why): idle OpenMP threads must not spin on the 2 shared cores.
+for _var, _val in (("OMP_WAIT_POLICY", "PASSIVE"), ("OPENBLAS_NUM_THREADS", "1"), ("MKL_NUM_THREADS", "1")):
+    os.environ.setdefault(_var, _val)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import defaultdict, deque
+from dataclasses import asdict
+
+import torch
+
+from common import protocol as P
+from common.config import BusConfig, PolicyConfig, PPOConfig, TrainConfig
+
+LEARNER_ID = "learner"
+
+
+# ----- rollouts in ------------------------------------------------------------------------------------------------
+class Inbox:
+    """Raw rollout payloads from a Zenoh callback into a FIFO; `drain` decodes and deduplicates them.
+
+    Per (actor, incarnation) it tracks the next expected seq: a higher seq records a gap (missing seqs), a lower
+    one is accepted only if it was missing (late), otherwise it is a duplicate and dropped."""
+
+    def __init__(self):
+        self.fifo: queue.SimpleQueue = queue.SimpleQueue()
+        self.next_seq: dict[tuple, int] = {}
+        self.missing: dict[tuple, set] = defaultdict(set)
+        self.received = self.frames = self.duplicates = self.gaps = self.late = self.malformed = 0
+
+    def on_sample(self, sample) -> None:  # Zenoh thread: enqueue only
+        self.fifo.put(sample.payload.to_bytes())
+
+    def accept(self, msg: P.RolloutBatch) -> bool:
+        src = (msg.actor_id, msg.info.get("incarnation", 0))
+        nxt = self.next_seq.get(src, 0)
+        if msg.seq >= nxt:
+            if msg.seq > nxt:
+                self.gaps += msg.seq - nxt
+                self.missing[src].update(range(nxt, msg.seq))
+                print(f"[learner] gap: {msg.actor_id} seq {nxt}..{msg.seq - 1} missing", file=sys.stderr, flush=True)
+            self.next_seq[src] = msg.seq + 1
+        elif msg.seq in self.missing[src]:
+            self.missing[src].discard(msg.seq)
+            self.gaps -= 1
+            self.late += 1
+        else:
+            self.duplicates += 1
+            return False
+        self.received += 1
+        self.frames += len(msg.policy_version)
+        return True
+
+    def drain(self, timeout: float = 0.0, limit: int = 10_000) -> list[P.RolloutBatch]:
+        """New segments in arrival order; waits up to `timeout` s for the first."""
+        out = []
+        for _ in range(limit):
+            try:
+                raw = self.fifo.get(timeout=timeout) if not out and timeout > 0 else self.fifo.get_nowait()
+            except queue.Empty:
+                break
+            try:
+                msg = P.decode(raw, expect=P.RolloutBatch)
+            except P.ProtocolError as e:
+                self.malformed += 1
+                print(f"[learner] dropped a malformed rollout: {e}", file=sys.stderr, flush=True)
+                continue
+            if self.accept(msg):
+                out.append(msg)
+        return out
+
+
+class SegmentBuffer:
+    """Segments waiting for an update, bucketed by length."""
+
+    def __init__(self, frames_per_batch: int, max_lag: int):
+        self.frames_per_batch, self.max_lag = frames_per_batch, max_lag
+        self.buckets: dict[int, deque] = defaultdict(deque)
+        self.dropped_frames = 0
+
+    def add(self, msg: P.RolloutBatch) -> None:
+        self.buckets[len(msg.policy_version)].append(msg)
+
+    def rows(self, T: int) -> int:
+        return max(1, round(self.frames_per_batch / T))
+
+    @property
+    def frames(self) -> int:
+        return sum(T * len(b) for T, b in self.buckets.items())
+
+    def take(self, version: int) -> list[P.RolloutBatch] | None:
+        """Drop segments older than max_lag; then B rows of one length if available (oldest first), else None."""
+        for T, b in self.buckets.items():
+            keep = deque(m for m in b if version - int(m.policy_version.min()) <= self.max_lag)
+            self.dropped_frames += T * (len(b) - len(keep))
+            self.buckets[T] = keep
+        for T, b in self.buckets.items():
+            if len(b) >= self.rows(T):
+                return [b.popleft() for _ in range(self.rows(T))]
+        return None
+
+
+# ----- what the other processes report ----------------------------------------------------------------------------
+class Telemetry:
+    """Worker and actor metrics (FIFO from a callback), worker liveliness; aggregated per logging window."""
+
+    def __init__(self):
+        self.fifo: queue.SimpleQueue = queue.SimpleQueue()
+        self.workers_alive: set[str] = set()
+        self.actors: dict[str, tuple[float, dict]] = {}  # id → (receipt time, latest values)
+        self.workers: dict[str, tuple[float, dict]] = {}
+        self._win = defaultdict(float)
+        self._p50: list[float] = []
+        self._p95: list[float] = []
+
+    def on_metrics(self, sample) -> None:  # Zenoh thread
+        self.fifo.put(("m", sample.payload.to_bytes()))
+
+    def on_liveliness(self, sample) -> None:  # Zenoh thread
+        from zenoh import SampleKind
+
+        self.fifo.put(("alive", P.keys.worker_id(sample.key_expr), sample.kind == SampleKind.PUT))
+
+    def drain(self) -> None:
+        while True:
+            try:
+                ev = self.fifo.get_nowait()
+            except queue.Empty:
+                return
+            if ev[0] == "alive":
+                (self.workers_alive.add if ev[2] else self.workers_alive.discard)(ev[1])
+                continue
+            try:
+                m = P.decode(ev[1], expect=P.Metrics)
+            except P.ProtocolError:
+                continue
+            now = time.monotonic()
+            if m.role == "worker":
+                self.workers[m.id] = (now, m.values)
+                v = m.values
+                self._win["served"] += float(v.get("window_served", 0))
+                self._win["window"] += float(v.get("window", 0))
+                self._win["busy"] += float(v.get("busy_fraction", 0)) * float(v.get("window", 0))
+                if v.get("window_served", 0):
+                    self._p50.append(float(v["solve_p50"]))
+                    self._p95.append(float(v["solve_p95"]))
+            elif m.role == "actor":
+                self.actors[m.id] = (now, m.values)
+
+    def fresh(self, table: dict, age: float = 3.0) -> list[dict]:
+        now = time.monotonic()
+        return [v for t, v in table.values() if now - t <= age]
+
+    def snapshot(self) -> dict[str, float]:
+        """Aggregates since the last snapshot (pool) and over the latest actor reports."""
+        w, out = self._win, {}
+        n_workers = max(1, len(self.fresh(self.workers)))
+        if w["window"] > 0:
+            out["pool/busy_fraction"] = w["busy"] / w["window"]
+            out["perf/feasibility_requests_s"] = w["served"] / (w["window"] / n_workers)
+        if self._p50:
+            out["pool/solve_p50_s"] = sorted(self._p50)[len(self._p50) // 2]
+            out["pool/solve_p95_s"] = sorted(self._p95)[len(self._p95) // 2]
+        actors = self.fresh(self.actors)
+        out["pool/workers_alive"] = float(len(self.workers_alive))
+        out["rollout/actors_reporting"] = float(len(actors))
+        if actors:
+            out["perf/env_steps_s"] = sum(a.get("env_steps_s", 0.0) for a in actors)
+            out["pool/in_flight"] = sum(a.get("dispatcher_in_flight", 0.0) for a in actors)
+            if "perf/feasibility_requests_s" not in out:  # kinematic runs: the actors' own checks
+                out["perf/feasibility_requests_s"] = sum(a.get("feasibility_requests_s", 0.0) for a in actors)
+        self._win, self._p50, self._p95 = defaultdict(float), [], []
+        return out
+
+
+# ----- weights out ------------------------------------------------------------------------------------------------
+class WeightsServer:
+    """Queryable answering the newest `Weights`, and the publisher of each new version."""
+
+    def __init__(self, bus, run: str):
+        from zenoh.handlers import Callback
+
+        self.key_latest = P.keys.latest_weights(run)
+        self._payload = b""
+        self.pub = bus.publisher(P.keys.weights(run))
+        bus.queryable(self.key_latest, Callback(self._on_query))
+
+    def _on_query(self, query) -> None:  # Zenoh thread
+        payload = self._payload
+        with query:
+            if payload:
+                query.reply(self.key_latest, payload)
+
+    def publish(self, weights: dict, version: int) -> None:
+        self._payload = P.encode(P.Weights(version, weights))
+        self.pub.put(self._payload)
+
+
+# ----- the process ------------------------------------------------------------------------------------------------
+def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
+    d, b = TrainConfig(), BusConfig()
+    p = argparse.ArgumentParser(prog="python -m learner.learner", description=__doc__.split("\n\n")[0])
+    p.add_argument("--endpoint", default=b.endpoint, help="router endpoint (default %(default)s)")
+    p.add_argument("--run", default=b.run, help="run name (key prefix hexapod/<run>/)")
+    p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"])
+    p.add_argument("--piles", type=int, default=d.n_piles)
+    p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"])
+    p.add_argument("--total-steps", type=int, default=d.total_steps)
+    p.add_argument("--logdir", default=d.logdir)
+    p.add_argument("--name", default=d.name)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--frames-per-batch", type=int, default=d.frames_per_batch)
+    p.add_argument("--max-policy-lag", type=int, default=2,
+                   help="drop segments acted with weights more than this many versions old")
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
+    p.add_argument("--epochs", type=int, default=None, help="override PPOConfig.ppo_epochs")
+    p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
+    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="PolicyConfig / PPOConfig overrides as deploy.serial's, e.g. policy.init_log_std=-1.6")
+    p.add_argument("--metrics-period", type=float, default=b.metrics_period)
+    p.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
+    a = p.parse_args(argv)
+    P.keys.rollouts(a.run)
+    cfg = TrainConfig(env=a.env, n_piles=a.piles, feasibility=a.feasibility, total_steps=a.total_steps,
+                      frames_per_batch=a.frames_per_batch, checkpoint_every=a.checkpoint_every, logdir=a.logdir,
+                      name=a.name or f"{a.env}_{a.feasibility}_{a.piles}_s{a.seed}", seed=a.seed, resume=a.resume)
+    return cfg, a
+
+
+class _Stop:
+    """SIGTERM / SIGINT, or the launcher (HEXAPOD_PARENT_PID) gone."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: self.event.set())
+
+    def __bool__(self) -> bool:
+        from actors.actor import parent_gone
+
+        return self.event.is_set() or parent_gone()
+
+
+class SteadyClock:
+    """Training throughput between update *starts*: a learner waiting for frames starts each update with an
+    (almost) empty buffer, so the frames trained on between two starts are the frames collected in between."""
+
+    def __init__(self):
+        self.first = self.last = None  # (monotonic time, env steps trained on before that update)
+
+    def update_starts(self, steps: int) -> None:
+        self.last = (time.monotonic(), steps)
+        self.first = self.first or self.last
+
+    def rates(self) -> dict:
+        if self.first is None or self.last[0] <= self.first[0]:
+            return {}
+        dt, dn = self.last[0] - self.first[0], self.last[1] - self.first[1]
+        return {"train_steps_s": dn / dt, "steady_steps": dn, "steady_s": dt}
+
+
+class LearnerProcess:
+    """The learner's state and bus entities; `loop` is the main loop."""
+
+    def __init__(self, cfg: TrainConfig, a: argparse.Namespace, bus):
+        from torch.utils.tensorboard import SummaryWriter
+        from zenoh.handlers import Callback
+
+        from deploy.serial import _overrides
+        from learner.metrics import RunningEpisodes
+        from learner.ppo import PPOLearner
+
+        self.cfg, self.a, self.bus = cfg, a, bus
+        self.run_dir = os.path.join(cfg.logdir, cfg.name)
+        os.makedirs(self.run_dir, exist_ok=True)
+        self.ckpt_path = os.path.join(self.run_dir, "checkpoint.pt")
+        over = _overrides(a.set)
+        ppo_kw = {"seed": cfg.seed, "total_frames": cfg.total_steps, **over["ppo"]}
+        ppo_kw.update({k: v for k, v in (("ppo_epochs", a.epochs), ("mini_batch_size", a.mini_batch)) if v})
+        self.learner = PPOLearner(PolicyConfig(**over["policy"]), PPOConfig(**ppo_kw))
+        self.counters = {"env_steps": 0, "episodes": 0, "wall": 0.0, "run": 0}
+        if cfg.resume and os.path.exists(self.ckpt_path):
+            self.counters.update(self.learner.load(self.ckpt_path).get("counters", {}))
+            self.counters["run"] = int(self.counters["run"]) + 1
+            print(f"[learner] resumed {self.ckpt_path}: update {self.learner.updates}, "
+                  f"{self.counters['env_steps']} env steps", flush=True)
+        with open(os.path.join(self.run_dir, "config.json"), "w") as f:
+            json.dump({"train": asdict(cfg), "policy": asdict(self.learner.policy_cfg),
+                       "ppo": asdict(self.learner.cfg),
+                       "distributed": {"run": a.run, "max_policy_lag": a.max_policy_lag}}, f, indent=1)
+        self.inbox, self.tele = Inbox(), Telemetry()
+        self.buffer = SegmentBuffer(cfg.frames_per_batch, a.max_policy_lag)
+        self.episodes, self.clock = RunningEpisodes(100), SteadyClock()
+        self.writer = SummaryWriter(self.run_dir)
+        self.t0, self.wall0 = time.monotonic(), float(self.counters["wall"])
+        self.t_metrics, self.last_lag = 0.0, float("nan")
+        # subscribers before the weights queryable: an actor that got weights finds the learner listening
+        bus.subscriber(P.keys.rollouts(a.run), Callback(self.inbox.on_sample))
+        bus.subscriber(P.keys.metrics(a.run), Callback(self.tele.on_metrics))
+        bus.liveliness_subscriber(P.keys.workers_liveliness(a.run), Callback(self.tele.on_liveliness))
+        self.weights = WeightsServer(bus, a.run)
+        self.weights.publish(self.learner.export_weights(), self.learner.version)
+
+    @property
+    def done(self) -> bool:
+        return self.counters["env_steps"] >= self.cfg.total_steps
+
+    def loop(self, stop) -> str:
+        """Until total steps ("done") or a stop request ("stopped")."""
+        self.status("ready")
+        while not stop and not self.done:
+            for msg in self.inbox.drain(timeout=0.05):
+                self.buffer.add(msg)
+            self.tele.drain()
+            segs = self.buffer.take(self.learner.version)
+            if segs:
+                self.train(segs)
+                self.t_metrics = 0.0  # report the new update at once
+            if time.monotonic() - self.t_metrics >= self.a.metrics_period:
+                self.t_metrics = time.monotonic()
+                self.publish_metrics()
+        return "done" if self.done else "stopped"
+
+    def train(self, segs: list[P.RolloutBatch]) -> None:
+        """One PPO update on B segments; the new weights out; TensorBoard; periodic checkpoint."""
+        from actors.actor import unpack_segments
+        from learner.metrics import batch_stats, episode_records
+        from learner.ppo import count_fields
+
+        batch = unpack_segments(segs)
+        lag = (self.learner.version - batch["policy_version"]).float()
+        bstats = batch_stats(batch)
+        self.episodes.add(episode_records(batch))
+        self.clock.update_starts(int(self.counters["env_steps"]))
+        ustats = self.learner.update(batch)
+        self.weights.publish(self.learner.export_weights(), self.learner.version)
+        self.counters["env_steps"] = step = int(self.counters["env_steps"]) + batch.numel()
+        self.counters["episodes"] = int(self.counters["episodes"]) + int(bstats["episodes"])
+        stats = {**bstats, **ustats, "fields": float(count_fields(batch))}
+        extra = {**self.tele.snapshot(), "rollout/policy_lag_min": lag.min().item(),
+                 "rollout/policy_lag_mean": lag.mean().item(), "rollout/policy_lag_max": lag.max().item(),
+                 "rollout/received_frames": self.inbox.frames, "rollout/dropped_lag": self.buffer.dropped_frames,
+                 "rollout/duplicates": self.inbox.duplicates, "rollout/gaps": self.inbox.gaps,
+                 "perf/update_time_s": ustats["update_time"],
+                 "perf/train_steps_s": self.clock.rates().get("train_steps_s", float("nan"))}
+        _log(self.writer, step, stats, extra, self.episodes)
+        self.last_lag = extra["rollout/policy_lag_mean"]
+        ep = self.episodes
+        print(f"[learner] upd {self.learner.updates:4d} | steps {step}/{self.cfg.total_steps} | update "
+              f"{ustats['update_time']:.1f} s | lag {extra['rollout/policy_lag_mean']:.2f} | succ {ep.success:.2f} "
+              f"rew {ep.reward:.1f}", flush=True)
+        if self.cfg.checkpoint_every and self.learner.updates % self.cfg.checkpoint_every == 0:
+            self.save()
+
+    def save(self) -> None:
+        self.counters["wall"] = self.wall0 + time.monotonic() - self.t0
+        self.learner.save(self.ckpt_path, extra={"counters": dict(self.counters), "train": asdict(self.cfg)})
+
+    def status(self, state: str) -> None:
+        detail = {"env_steps": int(self.counters["env_steps"]), "updates": self.learner.updates,
+                  **self.clock.rates()}
+        self.bus.put(P.keys.status(self.a.run, "learner", LEARNER_ID),
+                     P.encode(P.Status("learner", LEARNER_ID, time.time(), state, detail)))
+
+    def publish_metrics(self) -> None:
+        self.tele.drain()
+        actors = self.tele.fresh(self.tele.actors)
+        ib, ep = self.inbox, self.episodes
+        v = {"env_steps": int(self.counters["env_steps"]), "total_steps": self.cfg.total_steps,
+             "updates": self.learner.updates, "version": self.learner.version, "segments_received": ib.received,
+             "frames_received": ib.frames, "buffered": self.buffer.frames, "dropped_lag": self.buffer.dropped_frames,
+             "duplicates": ib.duplicates, "gaps": ib.gaps, "workers_alive": len(self.tele.workers_alive),
+             "actors_reporting": len(actors), "env_steps_s": sum(x.get("env_steps_s", 0.0) for x in actors),
+             "success_rate": ep.success, "episode_reward": ep.reward, "episodes": ep.total,
+             "policy_lag_mean": self.last_lag, **self.clock.rates()}
+        v = {k: (None if isinstance(x, float) and not math.isfinite(x) else x) for k, x in v.items()}
+        self.bus.put(P.keys.metrics(self.a.run, "learner", LEARNER_ID),
+                     P.encode(P.Metrics("learner", LEARNER_ID, time.time(), v)), block=False)
+
+    def close(self, final: str) -> None:
+        """Final checkpoint, last metrics and status."""
+        self.save()
+        self.writer.close()
+        ib = self.inbox
+        print(f"[learner] {final}: checkpoint {self.ckpt_path} (update {self.learner.updates}, "
+              f"{self.counters['env_steps']} steps; {ib.received} segments, {ib.duplicates} duplicates, "
+              f"{ib.gaps} missing, {self.buffer.dropped_frames} frames dropped for lag)", flush=True)
+        self.publish_metrics()
+        self.status(final)
+
+
+def run(cfg: TrainConfig, a: argparse.Namespace) -> int:
+    from common.bus import open_session
+
+    stop = _Stop()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    with open_session(a.endpoint, path=a.config) as bus:
+        proc = LearnerProcess(cfg, a, bus)
+        print(f"[learner] ready: {a.run} on {a.endpoint}, v{proc.learner.version}, logging to {proc.run_dir}",
+              flush=True)
+        final = "stopped"
+        try:
+            final = proc.loop(stop)
+        finally:
+            proc.close(final)
+    return 0
+
+
+def _log(writer, step: int, stats: dict, extra: dict, episodes) -> None:
+    """deploy.serial's scalars under the same tags, then the distributed ones."""
+    from deploy.serial import SCALARS
+
+    for tag, key in SCALARS.items():
+        if key in stats and math.isfinite(stats[key]):
+            writer.add_scalar(tag, stats[key], step)
+    for key, v in stats.items():
+        if key.startswith("reason/"):
+            writer.add_scalar(f"feasibility/{key[7:]}", v, step)
+    if episodes.buf:
+        writer.add_scalar("train/success_rate_100ep", episodes.success, step)
+    for tag, v in extra.items():
+        if v is not None and math.isfinite(v):
+            writer.add_scalar(tag, v, step)
+    writer.flush()
+
+
+def main(argv=None) -> int:
+    cfg, a = parse_args(argv)
+    return run(cfg, a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

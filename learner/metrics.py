@@ -1,0 +1,91 @@
+"""Episode and feasibility statistics of a collected batch, shared by deploy.serial and the distributed learner."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import torch
+from tensordict import TensorDictBase
+
+try:
+    from actors.mdp import REASON_CODES
+except Exception:  # pragma: no cover - the learner may run without the actor package's dependencies
+    REASON_CODES = ("ok", "boundary", "kinematic_start", "kinematic_end", "swing_unreachable", "dynamics",
+                    "time_limit", "invalid_input")
+
+
+def batch_stats(batch: TensorDictBase) -> dict[str, float]:
+    """Per-step feasibility shares, and per finished episode reward, length, success and AES.
+
+    Reads ("next", "accepted" / "reason") for every step, and at done steps ("next", "episode_reward"),
+    ("next", "step_count") (TorchRL's RewardSum / StepCounter), ("next", "success") and ("next", "start_dist")
+    (m). AES = episode steps / start–target distance in mm (the paper's Fig. 5b, Table 2). Keys that the batch
+    lacks are skipped."""
+    nxt = batch.get("next")
+    out: dict[str, float] = {"steps": float(batch.numel())}
+    if "accepted" in nxt.keys():
+        out["acceptance"] = nxt.get("accepted").float().mean().item()
+    if "reason" in nxt.keys():
+        counts = torch.bincount(nxt.get("reason").reshape(-1).long(), minlength=len(REASON_CODES)).float()
+        share = counts / counts.sum().clamp_min(1)
+        for name, v in zip(REASON_CODES, share.tolist()):
+            out[f"reason/{name}"] = v
+    done = nxt.get("done").reshape(-1)
+    n_ep = int(done.sum())
+    out["episodes"] = float(n_ep)
+    if n_ep:
+        def at_done(key):
+            return nxt.get(key).reshape(-1)[done].float() if key in nxt.keys() else None
+
+        rew, length, succ, dist = (at_done(k) for k in ("episode_reward", "step_count", "success", "start_dist"))
+        if rew is not None:
+            out["episode_reward"] = rew.mean().item()
+        if succ is not None:
+            out["success_rate"] = succ.mean().item()
+        if length is not None:
+            out["episode_length"] = length.mean().item()
+            if dist is not None:
+                aes = length / (dist * 1000.0).clamp_min(1e-6)
+                out["aes"] = aes.mean().item()
+                if succ is not None and succ.any():
+                    out["aes_success"] = aes[succ.bool()].mean().item()
+    return out
+
+
+def episode_records(batch: TensorDictBase) -> list[tuple[float, float, float]]:
+    """(reward, length, success) of every episode that ended in the batch."""
+    nxt = batch.get("next")
+    done = nxt.get("done").reshape(-1)
+    if not done.any():
+        return []
+    cols = []
+    for key in ("episode_reward", "step_count", "success"):
+        cols.append(nxt.get(key).reshape(-1)[done].float().tolist() if key in nxt.keys() else [float("nan")] * int(done.sum()))
+    return list(zip(*cols))
+
+
+class RunningEpisodes:
+    """The last `window` finished episodes, for progress lines (batch means are noisy with few episodes)."""
+
+    def __init__(self, window: int = 100):
+        self.buf: deque[tuple[float, float, float]] = deque(maxlen=window)
+        self.total = 0
+
+    def add(self, records) -> None:
+        self.buf.extend(records)
+        self.total += len(records)
+
+    def mean(self, i: int) -> float:
+        return sum(r[i] for r in self.buf) / len(self.buf) if self.buf else float("nan")
+
+    @property
+    def reward(self) -> float:
+        return self.mean(0)
+
+    @property
+    def length(self) -> float:
+        return self.mean(1)
+
+    @property
+    def success(self) -> float:
+        return self.mean(2)

@@ -1,0 +1,161 @@
+"""`python -m deploy.local` end to end: a short tfm run (router in the launcher, learner, actor, two workers)
+exits 0, leaves no process behind and writes the learner's and the pool's scalars; a worker killed mid-run does
+not stop the run; SIGTERM stops everything in order with a final checkpoint and exit 0."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SMALL = ["--feasibility", "tfm", "--actors", "1", "--envs-per-actor", "4", "--segment", "16",
+         "--frames-per-batch", "64", "--epochs", "1", "--mini-batch", "64", "--max-episode-steps", "20",
+         "--set", "policy.init_selector_loc=-1.2", "policy.init_log_std=-1.6"]
+"""Tiny batches; a policy that steps onto the nearest piles, so that many proposals reach the NLP workers."""
+
+LEARNER_TAGS = {"loss/policy", "loss/value", "train/acceptance", "train/episode_reward", "feasibility/ok",
+                "ppo/kl_approx", "perf/learner_samples_s", "perf/env_steps_s", "rollout/policy_lag_mean",
+                "rollout/policy_lag_max"}
+POOL_TAGS = {"pool/workers_alive", "pool/busy_fraction", "perf/feasibility_requests_s", "pool/solve_p50_s",
+             "pool/solve_p95_s", "pool/in_flight"}
+
+
+class Launcher:
+    """`python -m deploy.local ...` with its stdout collected on a thread."""
+
+    def __init__(self, tmp_path, *args):
+        self.logs = tmp_path / "run" / "logs"
+        cmd = [sys.executable, "-m", "deploy.local", "--logdir", str(tmp_path), "--name", "run", *SMALL, *args]
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT}, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=lambda: self.lines.extend(iter(self.proc.stdout.readline, "")),
+                                        daemon=True)
+        self._reader.start()
+
+    def wait_for(self, pattern: str, timeout: float, at_least: int | None = None) -> re.Match:
+        """The first output line matching `pattern` (whose group 1, if `at_least` is given, is ≥ at_least)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for line in list(self.lines):
+                m = re.search(pattern, line)
+                if m and (at_least is None or int(m.group(1)) >= at_least):
+                    return m
+            if self.proc.poll() is not None and not self._reader.is_alive():
+                break
+            time.sleep(0.2)
+        pytest.fail(f"no line matching {pattern!r}:\n{self.output}")
+
+    def pids(self) -> dict[str, int]:
+        return {m.group(1): int(m.group(2)) for line in self.lines
+                for m in [re.search(r"started (.+) \(pid (\d+)\)", line)] if m}
+
+    def wait(self, timeout: float) -> int:
+        code = self.proc.wait(timeout)
+        self._reader.join(5)
+        return code
+
+    def kill(self) -> None:
+        """After a failure: SIGKILL the launcher's whole process group (its own session), so nothing is left."""
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait()
+
+    @property
+    def output(self) -> str:
+        """The launcher's output and the end of every child's log (for failure messages)."""
+        logs = [f"== {f.name}\n" + f.read_text()[-1500:] for f in sorted(self.logs.glob("*.log"))] \
+            if self.logs.exists() else []
+        return "".join(self.lines)[-4000:] + "\n" + "\n".join(logs)
+
+
+def gone(pid: int) -> bool:
+    """Exited and reaped (a zombie still has its /proc entry)."""
+    return not os.path.exists(f"/proc/{pid}")
+
+
+def scalars(run_dir) -> dict:
+    tags = {}
+    for f in sorted(os.listdir(run_dir)):
+        if f.startswith("events.out.tfevents"):
+            ea = EventAccumulator(os.path.join(run_dir, f), size_guidance={"scalars": 0})
+            ea.Reload()
+            for t in ea.Tags()["scalars"]:
+                tags.setdefault(t, []).extend(ea.Scalars(t))
+    return tags
+
+
+def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
+    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "256")
+    try:
+        code = run.wait(300)
+        pids = run.pids()
+        assert code == 0, run.output
+        assert set(pids) == {"learner", "actor a0", "worker w0", "worker w1"}, run.output
+        assert all(gone(p) for p in pids.values()), "no process left behind"
+    finally:
+        run.kill()
+    assert "tensorboard --logdir" in run.output and "[local] upd    4" in run.output
+    tags = scalars(tmp_path / "run")
+    missing = (LEARNER_TAGS | POOL_TAGS) - set(tags)
+    assert not missing, f"missing {missing}; have {sorted(tags)}"
+    assert [e.step for e in tags["loss/policy"]] == [64, 128, 192, 256]
+    assert max(e.value for e in tags["pool/workers_alive"]) == 2
+    assert max(e.value for e in tags["perf/feasibility_requests_s"]) > 0
+    summary = json.loads((tmp_path / "run" / "local_summary.json").read_text())
+    assert summary["exit_code"] == 0 and summary["learner_state"] == "done"
+    assert all(c["exit_code"] == 0 for c in summary["children"].values()), summary["children"]
+    assert set(summary["steady"]["cpu_s"]) == {"router", "learner", "actor", "worker"}
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert state["counters"]["updates"] == 4 and state["extra"]["counters"]["env_steps"] == 256
+
+
+def test_killed_worker_does_not_stop_the_run_and_sigterm_stops_in_order(tmp_path):
+    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "1000000", "--checkpoint-every", "1000")
+    try:
+        run.wait_for(r"\[local\] upd +(\d+) ", 240, at_least=2)  # one line per tick: updates may be skipped
+        pids = run.pids()
+        os.kill(pids["worker w0"], signal.SIGKILL)
+        run.wait_for(r"worker w0 died \(exit -9\); the run goes on", 30)
+        m = run.wait_for(r"\[local\] upd +(\d+) .*workers 1/2", 120)
+        updates_before = int(m.group(1))
+        run.proc.send_signal(signal.SIGTERM)
+        code = run.wait(300)
+        assert code == 0, run.output
+        assert all(gone(p) for p in pids.values()), "no process left behind"
+    finally:
+        run.kill()
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert state["counters"]["updates"] >= max(3, updates_before), "the learner wrote a final checkpoint"
+    summary = json.loads((tmp_path / "run" / "local_summary.json").read_text())
+    assert summary["reason"] == "interrupted" and summary["learner_state"] == "stopped", run.output
+    codes = {n: c["exit_code"] for n, c in summary["children"].items()}
+    assert codes == {"learner": 0, "actor a0": 0, "worker w0": -9, "worker w1": 0}, codes
+
+
+def test_children_die_with_a_killed_launcher(tmp_path):
+    """SIGKILL of the launcher (no chance to clean up): every child still goes (PR_SET_PDEATHSIG → SIGTERM)."""
+    run = Launcher(tmp_path, "--workers", "1", "--total-steps", "1000000")
+    try:
+        run.wait_for(r"\[local\] upd +(\d+) ", 240, at_least=1)
+        pids = run.pids()
+        run.proc.kill()
+        run.proc.wait()
+        deadline = time.monotonic() + 60
+        while not all(gone(p) for p in pids.values()) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert all(gone(p) for p in pids.values()), {n: gone(p) for n, p in pids.items()}
+    finally:
+        run.kill()

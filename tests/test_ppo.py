@@ -1,0 +1,117 @@
+"""PPO learner: one update, exact save/resume, batch layouts, weight export, checkpoint atomicity."""
+
+import os
+
+import pytest
+import torch
+
+from common.config import PolicyConfig, PPOConfig
+from common.policy import action_distribution_params, make_actor
+from learner.ppo import PPOLearner, count_fields
+from learner.synthetic import synthetic_batch
+
+POL = PolicyConfig(gat_dim=16, trunk_cells=(64, 64, 64), fc4_cells=64)
+PPO = PPOConfig(ppo_epochs=2, mini_batch_size=32, seed=3, total_frames=10_000)
+
+
+def small_batch(seed, actor=None):
+    return synthetic_batch(n_envs=2, T=48, episodes_per_env=2, n_piles=50, max_piles=64, seed=seed, actor=actor)
+
+
+@pytest.fixture(scope="module")
+def batches():
+    """Two batches collected by a behaviour policy (its own weights), fixed for every test of the module."""
+    torch.manual_seed(99)
+    behaviour = make_actor(POL)
+    return small_batch(1, behaviour), small_batch(2, behaviour)
+
+
+def params(learner):
+    return torch.cat([p.detach().flatten() for p in [*learner.actor.parameters(), *learner.critic.parameters()]])
+
+
+def test_one_update_changes_parameters_and_gives_finite_losses(batches):
+    b, _ = batches
+    assert b.batch_size == (2, 48) and count_fields(b) == 4
+    learner = PPOLearner(POL, PPO)
+    before = params(learner).clone()
+    keys = set(b.keys(True, True))
+    stats = learner.update(b)
+    after = params(learner)
+    assert set(b.keys(True, True)) == keys and b["next", "knn"].dtype == torch.int64  # the input is not modified
+    assert not torch.equal(before, after)
+    for k in ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx", "clip_fraction",
+              "grad_norm_actor", "grad_norm_critic", "samples_s"):
+        assert k in stats and torch.isfinite(torch.tensor(stats[k])), k
+    assert stats["grad_steps"] == PPO.ppo_epochs * 3  # 96 frames / 32
+    assert learner.updates == 1 and learner.frames == 96
+    assert stats["lr"] == pytest.approx(PPO.lr)  # annealing starts at the full rate
+    assert learner.update(b)["lr"] == pytest.approx(PPO.lr * (1 - 96 / PPO.total_frames))
+
+
+def test_flat_single_row_batch(batches):
+    b, _ = batches
+    learner = PPOLearner(POL, PPO)
+    stats = learner.update(b[0])  # [T]: one environment's consecutive steps
+    assert stats["frames"] == 48
+
+
+def test_missing_keys_rejected(batches):
+    b, _ = batches
+    with pytest.raises(KeyError, match="action_log_prob"):
+        PPOLearner(POL, PPO).update(b.exclude("action_log_prob"))
+
+
+def test_resume_equals_uninterrupted(batches, tmp_path):
+    b1, b2 = batches
+    ref = PPOLearner(POL, PPO)
+    ref.update(b1)
+    s_ref = ref.update(b2)
+
+    first = PPOLearner(POL, PPO)
+    first.update(b1)
+    path = tmp_path / "ckpt" / "checkpoint.pt"
+    first.save(path, extra={"counters": {"env_steps": 96}})
+    assert not [f for f in os.listdir(path.parent) if ".tmp" in f]
+    # disturb every RNG the update could use, as a new process would have them
+    torch.manual_seed(12345)
+    import random
+
+    import numpy as np
+
+    random.seed(1)
+    np.random.seed(1)
+    resumed, extra = PPOLearner.from_checkpoint(path)
+    assert extra == {"counters": {"env_steps": 96}}
+    assert resumed.updates == 1 and resumed.frames == 96
+    s_res = resumed.update(b2)
+    torch.testing.assert_close(params(resumed), params(ref), atol=1e-6, rtol=0)
+    for k in ("loss_objective", "loss_critic", "entropy", "kl_approx", "clip_fraction"):
+        assert s_res[k] == pytest.approx(s_ref[k], abs=1e-6), k
+    # an existing learner resumes too
+    other = PPOLearner(POL, PPO)
+    other.load(path)
+    other.update(b2)
+    torch.testing.assert_close(params(other), params(ref), atol=1e-6, rtol=0)
+
+
+def test_load_rejects_other_architecture(batches, tmp_path):
+    learner = PPOLearner(POL, PPO)
+    learner.save(tmp_path / "c.pt")
+    with pytest.raises(ValueError, match="policy config"):
+        PPOLearner(PolicyConfig(), PPO).load(tmp_path / "c.pt")
+
+
+def test_exported_weights_reproduce_the_learner_policy(batches):
+    b, _ = batches
+    learner = PPOLearner(POL, PPO)
+    learner.update(b)
+    w = learner.export_weights()
+    actor = make_actor(POL)
+    from common.policy import load_actor_weights
+
+    assert load_actor_weights(actor, w) == learner.version == 1
+    td = b[0, :5]
+    torch.testing.assert_close(
+        action_distribution_params(actor, td)[0], action_distribution_params(learner.actor, td)[0]
+    )

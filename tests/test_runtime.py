@@ -1,0 +1,270 @@
+"""Actor ↔ learner over real Zenoh sessions on loopback (conftest's router), in process: rollouts arrive once each
+and in per-actor order, duplicates are dropped, weights reach actors with their version (late joiners too),
+segments older than the policy-lag bound are dropped, and a segment is exactly what PPO needs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+from zenoh.handlers import Callback
+
+from actors.actor import Actor, LocalFeasibility, PoolFeasibility, WeightsFollower, unpack_segments
+from actors.dispatcher import Dispatcher
+from actors.mdp import REASON_CODES
+from common import protocol as P
+from common.bus import open_session
+from common.config import EnvConfig, PolicyConfig
+from common.policy import export_actor_weights, make_actor
+from feasibility_workers.tfm import TFM
+from feasibility_workers.worker import Worker
+from learner.learner import Inbox, SegmentBuffer, WeightsServer
+from learner.ppo import REQUIRED_KEYS
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENV = EnvConfig(feasibility="kinematic", max_steps=12)
+"""Short episodes, so that segments hold several episodes and resets."""
+POLICY = PolicyConfig(init_selector_loc=-1.2, init_log_std=-1.6)
+"""Nearest-pile footholds and small steps: ~40 % of proposals pass the endpoint check and reach the NLP."""
+
+
+@pytest.fixture(scope="module")
+def tfm():
+    return TFM(ENV.robot, ENV.tfm)
+
+
+def make_local_actor(tfm, actor_id, sink, n_envs=2, segment=8, seed=0, version=0, check=None):
+    policy = make_actor(POLICY)
+    actor = Actor(ENV, actor_id, policy, LocalFeasibility(check or tfm.kinematic_check), sink, n_envs=n_envs,
+                  segment=segment, seed=seed)
+    actor.set_weights(export_actor_weights(policy, version))
+    return actor
+
+
+def run_until(actor, segments, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while actor.seq < segments:
+        assert time.monotonic() < deadline, f"only {actor.seq} segments in {timeout} s"
+        actor.step()
+
+
+def drain_until(inbox, n, timeout=10.0):
+    out, deadline = [], time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < deadline:
+        out += inbox.drain(timeout=0.1)
+    return out
+
+
+def test_segment_layout_is_what_ppo_needs(tfm):
+    sent = []
+    actor = make_local_actor(tfm, "a0", sent.append, n_envs=2, segment=16, version=3)
+    run_until(actor, 4)
+    msgs = [P.decode(P.encode(m), expect=P.RolloutBatch) for m in sent]  # through the wire codec
+    assert msgs[0].fields["knn"].dtype == np.int16 and msgs[0].frames["local_idx"].dtype == np.int16
+    batch = unpack_segments(msgs)
+    assert batch.batch_size == torch.Size([4, 16])
+    keys = batch.keys(include_nested=True)
+    assert all(k in keys for k in REQUIRED_KEYS)
+    assert (batch["policy_version"] == 3).all()
+    nxt, done = batch["next"], batch["next", "done"].squeeze(-1)
+    assert done.any(), "segments span episode ends"
+    for b in range(4):  # next observation of frame t = observation of frame t+1 within an episode
+        for t in range(15):
+            same_ep = not done[b, t]
+            for k in ("proprio", "local_rel", "local_idx", "field_id"):
+                if same_ep:
+                    assert torch.equal(nxt[k][b, t], batch[k][b, t + 1]), (b, t, k)
+            if done[b, t]:
+                assert batch["field_id"][b, t + 1] != batch["field_id"][b, t], "a reset draws a new field"
+    assert torch.equal(nxt["piles"], batch["piles"]) and torch.equal(nxt["knn"], batch["knn"])
+    steps, success = batch["next", "step_count"].squeeze(-1), batch["next", "success"].squeeze(-1)
+    assert steps.max() <= ENV.max_steps
+    assert ((steps[done] == ENV.max_steps) | success[done]).all(), "an episode ends at the cap or the target"
+
+
+def test_rollouts_arrive_once_in_per_actor_order(zenoh_hub, run_name, tfm):
+    inbox = Inbox()
+    with open_session(zenoh_hub) as learner_bus:
+        learner_bus.subscriber(P.keys.rollouts(run_name), Callback(inbox.on_sample))
+        time.sleep(0.3)
+        with open_session(zenoh_hub) as b0, open_session(zenoh_hub) as b1:
+            pubs, sent, actors = {}, {"a0": [], "a1": []}, []
+
+            def sink(aid):
+                def put(m):
+                    sent[aid].append(P.encode(m))
+                    pubs[aid].put(sent[aid][-1])
+
+                return put
+
+            for aid, bus, seed in (("a0", b0, 0), ("a1", b1, 1)):
+                pubs[aid] = bus.publisher(P.keys.rollouts(run_name, aid))
+                actors.append(make_local_actor(tfm, aid, sink(aid), seed=seed))
+            for _ in range(200):  # interleave the two actors
+                for a in actors:
+                    a.step()
+                if min(a.seq for a in actors) >= 6:
+                    break
+            pubs["a0"].put(sent["a0"][2])  # a re-sent batch
+            n = sum(len(v) for v in sent.values())
+            got = drain_until(inbox, n)
+            got += inbox.drain(timeout=0.5)
+    assert len(got) == n and inbox.duplicates == 1 and inbox.gaps == 0
+    for aid in ("a0", "a1"):
+        seqs = [m.seq for m in got if m.actor_id == aid]
+        assert seqs == list(range(len(sent[aid]))), (aid, seqs)
+
+
+def test_inbox_counts_gaps_and_late_arrivals():
+    inbox = Inbox()
+    mk = lambda seq, inc=7: P.RolloutBatch("a0", seq, np.zeros(1, np.int64), {"x": np.zeros(1)},  # noqa: E731
+                                           {"f": np.zeros(1)}, np.zeros(1, np.int32), {"incarnation": inc})
+    assert [inbox.accept(mk(s)) for s in (0, 1, 4, 2, 2, 5)] == [True, True, True, True, False, True]
+    assert inbox.gaps == 1 and inbox.late == 1 and inbox.duplicates == 1  # 3 is still missing
+    assert inbox.accept(mk(0, inc=8)), "a restarted actor (new incarnation) starts again from 0"
+
+
+def test_weights_reach_actors_and_late_joiners(zenoh_hub, run_name, tfm):
+    stop = threading.Event()
+    with open_session(zenoh_hub) as lbus, open_session(zenoh_hub) as abus:
+        server = WeightsServer(lbus, run_name)
+        reference = make_actor(POLICY)
+        server.publish(export_actor_weights(reference, 0), 0)
+        follower = WeightsFollower(abus, run_name)
+        first = follower.first(stop)
+        actor = make_local_actor(tfm, "a0", lambda m: None)
+        assert first.version == 0 and actor.set_weights(first.state) == 0
+        with torch.no_grad():
+            for p in reference.parameters():
+                p.add_(0.5)
+        time.sleep(0.2)
+        for v in (1, 2, 3):  # three versions before the actor looks: it keeps only the newest
+            server.publish(export_actor_weights(reference, v), v)
+        time.sleep(1.0)
+        w = follower.newest()
+        assert w is not None and w.version == 3 and follower.newest() is None
+        assert actor.set_weights(w.state) == 3
+        for (n, p), q in zip(actor.policy.named_parameters(), reference.parameters()):
+            assert torch.equal(p, q), n
+        with open_session(zenoh_hub) as late_bus:  # a late joiner asks the queryable
+            late = WeightsFollower(late_bus, run_name).first(stop)
+        assert late.version == 3
+
+
+def test_segments_beyond_max_lag_are_dropped(tfm):
+    sent = []
+    actor = make_local_actor(tfm, "a0", sent.append, n_envs=1, segment=4)
+    versions = [0, 1, 2, 3, 3, 4]
+    for v in versions:  # one segment per version
+        actor.set_weights(export_actor_weights(actor.policy, v))
+        run_until(actor, actor.seq + 1)
+    buf = SegmentBuffer(frames_per_batch=8, max_lag=2)
+    for m in sent:
+        buf.add(m)
+    rows = buf.take(version=4)  # lag 4, 3 dropped; 2 kept; 2 rows of 4 frames, oldest first
+    assert [int(m.policy_version.min()) for m in rows] == [2, 3]
+    assert buf.dropped_frames == 8
+    assert buf.take(version=6) is None and buf.dropped_frames == 8 + 4  # the v3 left is 3 behind: dropped
+    assert [int(m.policy_version[0]) for m in buf.buckets[4]] == [4]
+
+
+def test_mixed_version_segment_is_judged_by_its_oldest_frame(tfm):
+    sent = []
+    actor = make_local_actor(tfm, "a0", sent.append, n_envs=1, segment=6)
+    for v in (1, 2, 3):
+        actor.set_weights(export_actor_weights(actor.policy, v))
+        for _ in range(2):
+            actor.step()
+    assert [int(x) for x in sent[0].policy_version] == [1, 1, 2, 2, 3, 3]
+    buf = SegmentBuffer(frames_per_batch=6, max_lag=2)
+    buf.add(sent[0])
+    assert buf.take(version=4) is None and buf.dropped_frames == 6
+
+
+def test_pool_actor_sends_only_kinematically_valid_requests(zenoh_hub, run_name, tfm):
+    """A tfm actor over the pool (an in-process worker): requests failing the endpoint check never leave the
+    actor; every remote verdict is an NLP verdict; the actor's frames count them exactly."""
+    sent = []
+    with open_session(zenoh_hub) as wbus, open_session(zenoh_hub) as abus:
+        with Worker(wbus, run_name, "w0", tfm=tfm):
+            with Dispatcher(abus, run_name) as d:
+                assert d.wait_for_workers(1, timeout=10)
+                feas = PoolFeasibility(d, tfm.kinematic_check)
+                policy = make_actor(POLICY)
+                actor = Actor(EnvConfig(max_steps=12), "a0", policy, feas, sent.append, n_envs=4, segment=8)
+                actor.set_weights(export_actor_weights(policy, 0))
+                run_until(actor, 6, timeout=120)
+                while feas.pending:  # commit the verdicts still out, acting no more
+                    for i, result in feas.poll(0.1):
+                        actor._commit(i, result)
+                st = d.stats()
+    reasons = np.concatenate([m.frames["next.reason"][:, 0] for m in sent] +
+                             [np.array([f["reason"] for f in e.frames], dtype=np.int8) for e in actor.envs])
+    nlp = {REASON_CODES.index(r) for r in ("ok", "dynamics", "time_limit")}
+    assert feas.remote > 0 and st["delivered"] == feas.remote == sum(int(r) in nlp for r in reasons)
+    assert st["workers"]["w0"]["answered"] == feas.remote and feas.stats()["local_rejects"] > 0
+
+
+def test_learner_process_trains_dedupes_and_drops_stale_frames(zenoh_hub, run_name, tfm, tmp_path):
+    """`python -m learner.learner` against hand-fed segments: two fresh segments → update 1 (weights v1 put);
+    then a segment acted with v0 (lag 1 > --max-policy-lag 0: dropped), a re-sent one (duplicate) and two v1
+    segments → update 2 → total steps reached: status "done", exit 0."""
+    segs = []
+    actor = make_local_actor(tfm, "a0", segs.append, n_envs=1, segment=8)
+    run_until(actor, 3)
+    actor.set_weights(export_actor_weights(actor.policy, 1))
+    run_until(actor, 5)
+    assert [int(m.policy_version[0]) for m in segs] == [0, 0, 0, 1, 1]
+    cmd = [sys.executable, "-m", "learner.learner", "--endpoint", zenoh_hub, "--run", run_name, "--feasibility",
+           "kinematic", "--total-steps", "32", "--frames-per-batch", "16", "--max-policy-lag", "0", "--epochs", "1",
+           "--mini-batch", "16", "--threads", "1", "--logdir", str(tmp_path), "--name", "L", "--set",
+           "policy.init_selector_loc=-1.2", "policy.init_log_std=-1.6"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT}, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    learner_msgs = []
+    try:
+        with open_session(zenoh_hub) as bus:
+            bus.subscriber(P.keys.metrics(run_name, "learner"), Callback(
+                lambda s: learner_msgs.append(P.decode(s.payload.to_bytes()))))
+            bus.subscriber(P.keys.status(run_name, "learner"), Callback(
+                lambda s: learner_msgs.append(P.decode(s.payload.to_bytes()))))
+            follower = WeightsFollower(bus, run_name)
+            first = follower.first(threading.Event())
+            assert first.version == 0
+            pub = bus.publisher(P.keys.rollouts(run_name, "a0"))
+            time.sleep(0.5)
+            for m in segs[:2]:
+                pub.put(P.encode(m))
+            w = _wait_weights(follower, 1)
+            assert w.version == 1
+            for m in (segs[2], segs[0], segs[3], segs[4]):
+                pub.put(P.encode(m))
+            assert _wait_weights(follower, 2).version == 2
+            out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, out[-3000:]
+    status = [m for m in learner_msgs if isinstance(m, P.Status)]
+    assert status[-1].state == "done" and status[-1].detail["env_steps"] == 32 and status[-1].detail["updates"] == 2
+    last = [m for m in learner_msgs if isinstance(m, P.Metrics)][-1].values
+    assert last["dropped_lag"] == 8 and last["duplicates"] == 1 and last["gaps"] == 0
+    assert last["frames_received"] == 40, "5 distinct segments of 8 frames"
+    assert os.path.exists(tmp_path / "L" / "checkpoint.pt")
+
+
+def _wait_weights(follower, version, timeout=90.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        w = follower.newest()
+        if w is not None and w.version >= version:
+            return w
+        time.sleep(0.05)
+    raise AssertionError(f"no weights v{version} in {timeout} s")
