@@ -212,7 +212,10 @@ class Actor:
                  segment: int = 64, seed: int = 0, min_batch: int | None = None):
         if env_cfg.max_piles > 32767:
             raise ValueError("pile indices travel as int16: max_piles must be < 32768")
+        from common.policy import enable_field_cache
+
         self.mdp, self.id, self.policy = PileMDP(env_cfg), actor_id, policy
+        enable_field_cache(policy, 2 * n_envs)  # each env keeps its field for a whole episode
         self.feas, self.sink, self.segment = feasibility, sink, segment
         self.min_batch = min_batch or n_envs
         self.version = -1

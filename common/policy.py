@@ -125,6 +125,29 @@ class FieldEncoder(nn.Module):
         _mlp_init(self.leg_lin, 1.0)
         self.dedup_fields = True
         """Encode each distinct field once (always, in use); False encodes every frame's field (benchmarks)."""
+        self.cache_fields = 0
+        """Inference only: keep the node embeddings of up to this many recent fields across calls, keyed by
+        field_id (0: off). An actor steps the same few fields for whole episodes, so this skips the GAT on nearly
+        every step. Used only with gradients off; `clear_cache` (called by `load_actor_weights`) drops it."""
+        self._cache: dict[int, torch.Tensor] = {}
+
+    def clear_cache(self) -> None:
+        self._cache.clear()
+
+    def _encode(self, uniq, first, piles, mask_u, knn) -> torch.Tensor:
+        """(U, P, D) node embeddings of the distinct fields, from the cache where it holds them."""
+        if not self.cache_fields or torch.is_grad_enabled():
+            return self.nodes(piles[first], mask_u, knn[first])
+        ids = uniq.tolist()
+        missing = [i for i, f in enumerate(ids) if f not in self._cache]
+        if missing:
+            m = torch.tensor(missing, dtype=torch.long)
+            fresh = self.nodes(piles[first[m]], mask_u[m], knn[first[m]])
+            for j, i in enumerate(missing):
+                self._cache[ids[i]] = fresh[j]
+            while len(self._cache) > self.cache_fields:
+                self._cache.pop(next(iter(self._cache)))  # oldest first (dicts keep insertion order)
+        return torch.stack([self._cache[f] for f in ids])
 
     @property
     def global_dim(self) -> int:
@@ -157,7 +180,7 @@ class FieldEncoder(nn.Module):
         first = torch.full((U,), N, dtype=torch.long, device=fid.device)
         first.scatter_reduce_(0, inv, torch.arange(N, device=fid.device), reduce="amin")
         mask_u = pile_mask[first].bool()
-        h = self.nodes(piles[first], mask_u, knn[first])  # (U, P, D): the GAT runs once per distinct field
+        h = self._encode(uniq, first, piles, mask_u, knn)  # (U, P, D): the GAT runs once per distinct field
         mf = mask_u.unsqueeze(-1).to(h.dtype)
         mean = (h * mf).sum(1) / mf.sum(1).clamp_min(1.0)
         mx = h.masked_fill(~mask_u.unsqueeze(-1), float("-inf")).amax(1)
@@ -371,6 +394,15 @@ def export_actor_weights(actor: nn.Module, version: int) -> dict[str, "np.ndarra
     return out
 
 
+def enable_field_cache(module: nn.Module, n_fields: int) -> None:
+    """Inference processes (actors, evaluation): reuse each field's GAT embeddings across calls while the
+    weights stay the same (see FieldEncoder.cache_fields)."""
+    for m in module.modules():
+        if isinstance(m, FieldEncoder):
+            m.cache_fields = n_fields
+            m.clear_cache()
+
+
 def load_actor_weights(actor: nn.Module, weights: dict) -> int:
     """Load a dict made by `export_actor_weights` (numpy arrays or tensors) into `actor` in place (strict: every
     name must match, shapes included). Returns the version."""
@@ -378,4 +410,7 @@ def load_actor_weights(actor: nn.Module, weights: dict) -> int:
 
     state = {k: torch.as_tensor(np.asarray(v)) for k, v in weights.items() if k != WEIGHTS_VERSION_KEY}
     actor.load_state_dict(state, strict=True)
+    for m in actor.modules():
+        if isinstance(m, FieldEncoder):
+            m.clear_cache()
     return int(np.asarray(weights[WEIGHTS_VERSION_KEY])) if WEIGHTS_VERSION_KEY in weights else -1

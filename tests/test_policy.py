@@ -239,3 +239,34 @@ def test_value_normalisation_preserves_outputs(critic):
         torch.testing.assert_close(critic(td.clone())["state_value"], v0, atol=1e-4, rtol=1e-5)
     finally:
         net.load_state_dict(state)
+
+
+def test_field_cache_gives_the_same_actions_and_is_dropped_with_new_weights():
+    """The actor-side cache of field embeddings changes no output, and loading weights invalidates it."""
+    import torch
+    from tensordict import TensorDict
+
+    from actors.mdp import PileMDP
+    from common.config import EnvConfig
+    from common.policy import (
+        action_distribution_params, enable_field_cache, export_actor_weights, load_actor_weights, make_actor,
+    )
+
+    mdp = PileMDP(EnvConfig(kind="E2", n_piles=400))
+    obs = [mdp.observe(mdp.reset(s)) for s in (1, 2, 1)]
+    td = TensorDict({k: torch.from_numpy(__import__("numpy").stack([o[k] for o in obs])) for k in obs[0]}, [3])
+    torch.manual_seed(0)
+    actor, other = make_actor(), make_actor()
+    with torch.no_grad():
+        ref = action_distribution_params(actor, td)
+        enable_field_cache(actor, 8)
+        for _ in range(2):  # the second call is served from the cache
+            loc, scale = action_distribution_params(actor, td)
+            torch.testing.assert_close(loc, ref[0])
+            torch.testing.assert_close(scale, ref[1])
+        from common.policy import FieldEncoder
+
+        caches = [m._cache for m in actor.modules() if isinstance(m, FieldEncoder)]
+        assert [len(c) for c in caches] == [2]  # two distinct fields among the three frames
+        load_actor_weights(actor, export_actor_weights(other, 3))
+        torch.testing.assert_close(action_distribution_params(actor, td)[0], action_distribution_params(other, td)[0])
