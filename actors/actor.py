@@ -391,10 +391,10 @@ def main(argv=None) -> int:
     stop = _stop_event()
     from common.bus import open_session
     from common.policy import make_actor
-    from deploy.serial import _overrides
+    from common.config import parse_overrides
     from feasibility_workers.tfm import TFM
 
-    policy_cfg = PolicyConfig(**_overrides(a.set)["policy"])
+    policy_cfg = PolicyConfig(**parse_overrides(a.set)["policy"])
     over = {"max_steps": a.max_episode_steps} if a.max_episode_steps else {}
     env_cfg = EnvConfig(kind=a.env, n_piles=a.piles, feasibility=a.feasibility, **over)
     tfm = TFM(env_cfg.robot, env_cfg.tfm)

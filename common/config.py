@@ -7,6 +7,7 @@ robot of this size and each carries a line on why.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -296,3 +297,26 @@ class BusConfig:
     in-flight bound times the expected number of actors."""
     metrics_period: float = 1.0
     """Seconds between two Metrics puts of a worker or dispatcher owner."""
+
+
+def parse_overrides(items: list[str]) -> dict[str, dict]:
+    """{"policy": {...}, "ppo": {...}} from SECTION.FIELD=VALUE strings, values typed like the field default."""
+    classes = {"policy": PolicyConfig, "ppo": PPOConfig}
+    out: dict[str, dict] = {"policy": {}, "ppo": {}}
+    for item in items:
+        key, _, value = item.partition("=")
+        section, _, name = key.partition(".")
+        if section not in classes or not value:
+            raise SystemExit(f"--set {item!r}: expected policy.FIELD=VALUE or ppo.FIELD=VALUE")
+        fields = {f.name: f for f in dataclasses.fields(classes[section])}
+        if name not in fields:
+            raise SystemExit(f"--set {item!r}: {classes[section].__name__} has no field {name!r}")
+        default = getattr(classes[section](), name)
+        if isinstance(default, bool):
+            typed = value.lower() in ("1", "true", "yes")
+        elif isinstance(default, tuple):
+            typed = tuple(int(x) for x in value.split(","))
+        else:
+            typed = type(default)(value)
+        out[section][name] = typed
+    return out

@@ -34,33 +34,10 @@ from dataclasses import asdict
 
 import torch
 
-from common.config import PolicyConfig, PPOConfig, TrainConfig
-from learner.metrics import RunningEpisodes, batch_stats, episode_records
+from common.config import PolicyConfig, PPOConfig, TrainConfig, parse_overrides
+from learner.metrics import RunningEpisodes, batch_stats, episode_records, write_scalars
 from learner.ppo import PPOLearner, count_fields
 
-SCALARS = {
-    # TensorBoard tag: key of batch_stats / PPOLearner.update
-    "train/episode_reward": "episode_reward",
-    "train/success_rate": "success_rate",
-    "train/episode_length": "episode_length",
-    "train/aes": "aes",
-    "train/aes_success": "aes_success",
-    "train/acceptance": "acceptance",
-    "loss/policy": "loss_objective",
-    "loss/value": "loss_critic",
-    "loss/entropy": "loss_entropy",
-    "ppo/entropy": "entropy",
-    "ppo/kl_approx": "kl_approx",
-    "ppo/clip_fraction": "clip_fraction",
-    "ppo/grad_norm_actor": "grad_norm_actor",
-    "ppo/grad_norm_critic": "grad_norm_critic",
-    "ppo/explained_variance": "explained_variance",
-    "ppo/lr": "lr",
-    "ppo/log_std_mean": "log_std_mean",
-    "ppo/value_target_mean": "value_target_mean",
-    "perf/learner_samples_s": "samples_s",
-    "perf/learner_frames_s": "frames_s",
-}
 
 
 def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
@@ -106,31 +83,6 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
         max_episode_steps=a.max_episode_steps,
     )
     return cfg, a
-
-
-def _overrides(items: list[str]) -> dict[str, dict]:
-    """{"policy": {...}, "ppo": {...}} from SECTION.FIELD=VALUE strings, values typed like the field default."""
-    import dataclasses
-
-    classes = {"policy": PolicyConfig, "ppo": PPOConfig}
-    out: dict[str, dict] = {"policy": {}, "ppo": {}}
-    for item in items:
-        key, _, value = item.partition("=")
-        section, _, name = key.partition(".")
-        if section not in classes or not value:
-            raise SystemExit(f"--set {item!r}: expected policy.FIELD=VALUE or ppo.FIELD=VALUE")
-        fields = {f.name: f for f in dataclasses.fields(classes[section])}
-        if name not in fields:
-            raise SystemExit(f"--set {item!r}: {classes[section].__name__} has no field {name!r}")
-        default = getattr(classes[section](), name)
-        if isinstance(default, bool):
-            typed = value.lower() in ("1", "true", "yes")
-        elif isinstance(default, tuple):
-            typed = tuple(int(x) for x in value.split(","))
-        else:
-            typed = type(default)(value)
-        out[section][name] = typed
-    return out
 
 
 def make_envs(cfg: TrainConfig, seed: int, parallel: bool = False):
@@ -196,7 +148,7 @@ def run(cfg: TrainConfig, args: argparse.Namespace | None = None) -> dict:
     os.makedirs(run_dir, exist_ok=True)
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
 
-    over = _overrides(getattr(args, "set", []) or [])
+    over = parse_overrides(getattr(args, "set", []) or [])
     ppo_kw = {"seed": cfg.seed, "total_frames": cfg.total_steps, **over["ppo"]}
     for k, v in (("ppo_epochs", args.epochs), ("mini_batch_size", args.mini_batch), ("lr", args.lr),
                  ("entropy_coeff", args.entropy_coeff)):
@@ -255,12 +207,7 @@ def run(cfg: TrainConfig, args: argparse.Namespace | None = None) -> dict:
                 step = int(counters["env_steps"])
                 stats = {**bstats, **ustats, "env_steps_s": batch.numel() / collect_time,
                          "fields": float(count_fields(batch))}
-                for tag, key in SCALARS.items():
-                    if key in stats and math.isfinite(stats[key]):
-                        writer.add_scalar(tag, stats[key], step)
-                for key, v in stats.items():
-                    if key.startswith("reason/"):
-                        writer.add_scalar(f"feasibility/{key[7:]}", v, step)
+                write_scalars(writer, step, stats)
                 writer.add_scalar("perf/env_steps_s", stats["env_steps_s"], step)
                 if episodes.buf:
                     writer.add_scalar("train/success_rate_100ep", episodes.success, step)

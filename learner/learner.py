@@ -301,7 +301,7 @@ class LearnerProcess:
         from torch.utils.tensorboard import SummaryWriter
         from zenoh.handlers import Callback
 
-        from deploy.serial import _overrides
+        from common.config import parse_overrides
         from learner.metrics import RunningEpisodes
         from learner.ppo import PPOLearner
 
@@ -309,7 +309,7 @@ class LearnerProcess:
         self.run_dir = os.path.join(cfg.logdir, cfg.name)
         os.makedirs(self.run_dir, exist_ok=True)
         self.ckpt_path = os.path.join(self.run_dir, "checkpoint.pt")
-        over = _overrides(a.set)
+        over = parse_overrides(a.set)
         ppo_kw = {"seed": cfg.seed, "total_frames": cfg.total_steps, **over["ppo"]}
         ppo_kw.update({k: v for k, v in (("ppo_epochs", a.epochs), ("mini_batch_size", a.mini_batch)) if v})
         self.learner = PPOLearner(PolicyConfig(**over["policy"]), PPOConfig(**ppo_kw))
@@ -444,14 +444,9 @@ def run(cfg: TrainConfig, a: argparse.Namespace) -> int:
 
 def _log(writer, step: int, stats: dict, extra: dict, episodes) -> None:
     """deploy.serial's scalars under the same tags, then the distributed ones."""
-    from deploy.serial import SCALARS
+    from learner.metrics import write_scalars
 
-    for tag, key in SCALARS.items():
-        if key in stats and math.isfinite(stats[key]):
-            writer.add_scalar(tag, stats[key], step)
-    for key, v in stats.items():
-        if key.startswith("reason/"):
-            writer.add_scalar(f"feasibility/{key[7:]}", v, step)
+    write_scalars(writer, step, stats)
     if episodes.buf:
         writer.add_scalar("train/success_rate_100ep", episodes.success, step)
     for tag, v in extra.items():

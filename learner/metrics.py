@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from collections import deque
 
 import torch
@@ -89,3 +91,56 @@ class RunningEpisodes:
     @property
     def success(self) -> float:
         return self.mean(2)
+
+
+SCALARS = {
+    # TensorBoard tag: key of batch_stats / PPOLearner.update
+    "train/episode_reward": "episode_reward",
+    "train/success_rate": "success_rate",
+    "train/episode_length": "episode_length",
+    "train/aes": "aes",
+    "train/aes_success": "aes_success",
+    "train/acceptance": "acceptance",
+    "loss/policy": "loss_objective",
+    "loss/value": "loss_critic",
+    "loss/entropy": "loss_entropy",
+    "ppo/entropy": "entropy",
+    "ppo/kl_approx": "kl_approx",
+    "ppo/clip_fraction": "clip_fraction",
+    "ppo/grad_norm_actor": "grad_norm_actor",
+    "ppo/grad_norm_critic": "grad_norm_critic",
+    "ppo/explained_variance": "explained_variance",
+    "ppo/lr": "lr",
+    "ppo/log_std_mean": "log_std_mean",
+    "ppo/value_target_mean": "value_target_mean",
+    "perf/learner_samples_s": "samples_s",
+    "perf/learner_frames_s": "frames_s",
+}
+"""TensorBoard tag → key of `batch_stats` / `PPOLearner.update`; shared by deploy.serial and the learner process
+so serial and distributed runs compare tag for tag."""
+
+
+def write_scalars(writer, step: int, stats: dict) -> None:
+    """The SCALARS present in `stats`, and each "reason/<r>" share as "feasibility/<r>"."""
+    for tag, key in SCALARS.items():
+        if key in stats and math.isfinite(stats[key]):
+            writer.add_scalar(tag, stats[key], step)
+    for key, v in stats.items():
+        if key.startswith("reason/"):
+            writer.add_scalar(f"feasibility/{key[7:]}", v, step)
+
+
+def read_scalars(run_dir) -> dict:
+    """{tag: [ScalarEvent, ...]} of every TensorBoard event file in `run_dir` (for tests and plots)."""
+    import os
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags: dict = {}
+    for f in sorted(os.listdir(run_dir)):
+        if f.startswith("events.out.tfevents"):
+            ea = EventAccumulator(os.path.join(run_dir, f), size_guidance={"scalars": 0})
+            ea.Reload()
+            for t in ea.Tags()["scalars"]:
+                tags.setdefault(t, []).extend(ea.Scalars(t))
+    return tags

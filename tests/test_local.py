@@ -15,7 +15,8 @@ import time
 
 import pytest
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from learner.metrics import read_scalars
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = ["--feasibility", "tfm", "--actors", "1", "--envs-per-actor", "4", "--segment", "16",
@@ -86,18 +87,7 @@ def gone(pid: int) -> bool:
     return not os.path.exists(f"/proc/{pid}")
 
 
-def scalars(run_dir) -> dict:
-    tags = {}
-    for f in sorted(os.listdir(run_dir)):
-        if f.startswith("events.out.tfevents"):
-            ea = EventAccumulator(os.path.join(run_dir, f), size_guidance={"scalars": 0})
-            ea.Reload()
-            for t in ea.Tags()["scalars"]:
-                tags.setdefault(t, []).extend(ea.Scalars(t))
-    return tags
-
-
-def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
+def test_short_tfm_run_exits_cleanly_with_learner_and_pool_read_scalars(tmp_path):
     run = Launcher(tmp_path, "--workers", "2", "--total-steps", "256")
     try:
         code = run.wait(300)
@@ -108,7 +98,7 @@ def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     finally:
         run.kill()
     assert "tensorboard --logdir" in run.output and "[local] upd    4" in run.output
-    tags = scalars(tmp_path / "run")
+    tags = read_scalars(tmp_path / "run")
     missing = (LEARNER_TAGS | POOL_TAGS) - set(tags)
     assert not missing, f"missing {missing}; have {sorted(tags)}"
     assert [e.step for e in tags["loss/policy"]] == [64, 128, 192, 256]

@@ -9,7 +9,8 @@ import time
 
 import pytest
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from learner.metrics import read_scalars
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -41,17 +42,6 @@ def serial(logdir, *extra, timeout=240):
     return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
 
 
-def scalars(run_dir):
-    tags = {}
-    for f in sorted(os.listdir(run_dir)):
-        if f.startswith("events.out.tfevents"):
-            ea = EventAccumulator(os.path.join(run_dir, f), size_guidance={"scalars": 0})
-            ea.Reload()
-            for t in ea.Tags()["scalars"]:
-                tags.setdefault(t, []).extend(ea.Scalars(t))
-    return tags
-
-
 def counters(run_dir):
     state = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
     return state["counters"]["updates"], state["extra"]["counters"]["env_steps"]
@@ -62,7 +52,7 @@ def test_smoke_run_writes_scalars_and_resumes(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "[serial] upd    3" in r.stdout and "ETA" in r.stdout
     run_dir = tmp_path / "smoke"
-    tags = scalars(run_dir)
+    tags = read_scalars(run_dir)
     missing = EXPECTED_TAGS - set(tags)
     assert not missing, f"missing {missing}; have {sorted(tags)}"
     assert [e.step for e in tags["loss/policy"]] == [128, 256, 384]
@@ -72,7 +62,7 @@ def test_smoke_run_writes_scalars_and_resumes(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resumed" in r.stdout and "[serial] upd    4" in r.stdout
     assert counters(run_dir) == (4, 512)
-    steps = sorted(e.step for e in scalars(run_dir)["loss/policy"])
+    steps = sorted(e.step for e in read_scalars(run_dir)["loss/policy"])
     assert steps == [128, 256, 384, 512]
 
 
