@@ -422,8 +422,11 @@ def main(argv=None) -> int:
             w = weights.newest()  # loaded between inference batches; a lower version: the learner restarted
             if w is not None and w.version != actor.version:
                 actor.set_weights(w.state)
+            seq = actor.seq
             actor.step()
-            if time.monotonic() - t_metrics >= a.metrics_period:
+            # Every period, and at once with the first segment: the learner's first update then sees actor
+            # metrics (env steps/s, in-flight requests) even in a run shorter than a period.
+            if time.monotonic() - t_metrics >= a.metrics_period or (seq == 0 and actor.seq > 0):
                 t_metrics = time.monotonic()
                 _publish_metrics(bus, a, actor, feas, rates)
         if dispatcher is not None:

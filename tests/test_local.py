@@ -87,7 +87,7 @@ def gone(pid: int) -> bool:
     return not os.path.exists(f"/proc/{pid}")
 
 
-def test_short_tfm_run_exits_cleanly_with_learner_and_pool_read_scalars(tmp_path):
+def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     run = Launcher(tmp_path, "--workers", "2", "--total-steps", "256")
     try:
         code = run.wait(300)
