@@ -145,9 +145,12 @@ class FieldEncoder(nn.Module):
             fresh = self.nodes(piles[first[m]], mask_u[m], knn[first[m]])
             for j, i in enumerate(missing):
                 self._cache[ids[i]] = fresh[j]
-            while len(self._cache) > self.cache_fields:
-                self._cache.pop(next(iter(self._cache)))  # oldest first (dicts keep insertion order)
-        return torch.stack([self._cache[f] for f in ids])
+        for f in ids:  # least recently used last out: re-insert what this call uses
+            self._cache[f] = self._cache.pop(f)
+        out = torch.stack([self._cache[f] for f in ids])
+        while len(self._cache) > max(self.cache_fields, len(ids)):
+            self._cache.pop(next(iter(self._cache)))
+        return out
 
     @property
     def global_dim(self) -> int:

@@ -268,5 +268,10 @@ def test_field_cache_gives_the_same_actions_and_is_dropped_with_new_weights():
 
         caches = [m._cache for m in actor.modules() if isinstance(m, FieldEncoder)]
         assert [len(c) for c in caches] == [2]  # two distinct fields among the three frames
+        # More fields than the cache holds, in turns: every call is still answered, the cache stays bounded.
+        enable_field_cache(actor, 1)
+        for _ in range(2):
+            torch.testing.assert_close(action_distribution_params(actor, td)[0], ref[0])
+        assert [len(c) for c in caches] == [2]  # bounded by what one call needs
         load_actor_weights(actor, export_actor_weights(other, 3))
         torch.testing.assert_close(action_distribution_params(actor, td)[0], action_distribution_params(other, td)[0])
