@@ -182,6 +182,8 @@ def supervise(a, children: list[Child], mon: Monitor, sig: _Signals, window: dic
     shown = {"upd": -1, "t": time.monotonic()}
     while not sig.count:
         time.sleep(0.5)
+        if sig.count:  # a signal during the sleep: what exits from here on is the shutdown, not a death
+            break
         exited = [c for c in children if c.returncode is not None and not c.reported]
         mon.drain()  # after the exit check: a learner's last metrics arrive before its exit is seen
         for c in children:

@@ -56,8 +56,11 @@ class Child:
                    HEXAPOD_PARENT_PID=str(os.getpid()), PYTHONUNBUFFERED="1")
         os.makedirs(os.path.dirname(self.log_path), exist_ok=True)
         with open(self.log_path, "ab") as log:
+            # Own session: a terminal Ctrl-C reaches only the launcher, which then stops the children in order
+            # (actors, learner with its final checkpoint, workers); PR_SET_PDEATHSIG still ties them to it.
             self.popen = subprocess.Popen([sys.executable, "-m", "deploy.procs", *self.cmd], stdout=log,
-                                          stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+                                          stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                          start_new_session=True)
         self.started = time.monotonic()
         return self
 
