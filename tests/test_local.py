@@ -149,3 +149,22 @@ def test_children_die_with_a_killed_launcher(tmp_path):
         assert all(gone(p) for p in pids.values()), {n: gone(p) for n, p in pids.items()}
     finally:
         run.kill()
+
+
+def test_ctrl_c_on_the_terminal_stops_in_order(tmp_path):
+    """Ctrl-C signals the terminal's whole foreground group: the launcher alone handles it and stops its children
+    in order, exit 0, the learner's final checkpoint written, nothing reported as dead."""
+    run = Launcher(tmp_path, "--workers", "1", "--total-steps", "1000000", "--checkpoint-every", "1000")
+    try:
+        run.wait_for(r"\[local\] upd +(\d+) ", 240, at_least=1)
+        pids = run.pids()
+        os.killpg(run.proc.pid, signal.SIGINT)
+        assert run.wait(300) == 0, run.output
+        assert all(gone(p) for p in pids.values()), "no process left behind"
+    finally:
+        run.kill()
+    assert "died" not in run.output.split("SIGINT")[-1], run.output
+    summary = json.loads((tmp_path / "run" / "local_summary.json").read_text())
+    assert summary["reason"] == "interrupted" and summary["learner_state"] == "stopped", run.output
+    assert all(c["exit_code"] == 0 for c in summary["children"].values()), summary["children"]
+    assert (tmp_path / "run" / "checkpoint.pt").exists()
