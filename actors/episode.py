@@ -57,3 +57,27 @@ def greedy_policy(mdp: PileMDP, checker, seed: int = 0, tries: int = 32):
         return rng.uniform(-1, 1, 8)
 
     return act
+
+
+def checkpoint_policy(path: str, deterministic: bool = False):
+    """The actor of a PPO checkpoint (learner.ppo) as an `act` function: sampled actions by default, tanh(μ) with
+    `deterministic` (a deterministic policy repeats a rejected action: the state does not change)."""
+    import torch
+    from tensordict import TensorDict
+
+    from common.policy import deterministic as deterministic_mode
+    from common.policy import enable_field_cache
+    from learner.ppo import PPOLearner
+
+    actor = PPOLearner.from_checkpoint(path)[0].actor
+    enable_field_cache(actor, 2)
+
+    def act(obs, state: State) -> np.ndarray:
+        td = TensorDict({k: torch.from_numpy(v).unsqueeze(0) for k, v in obs.items()}, batch_size=[1])
+        with torch.no_grad():
+            if deterministic:
+                with deterministic_mode():
+                    return actor(td)["action"][0].numpy()
+            return actor(td)["action"][0].numpy()
+
+    return act

@@ -15,7 +15,7 @@ import sys
 
 import numpy as np
 
-from actors.episode import StepRecord, greedy_policy, random_policy, record_episode
+from actors.episode import StepRecord, checkpoint_policy, greedy_policy, random_policy, record_episode
 from actors.mdp import BOUNDARY, PileMDP
 from common.config import EnvConfig
 from common.robot import euler_to_matrix
@@ -93,6 +93,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--feasibility", default="tfm", choices=["tfm", "kinematic"])
     ap.add_argument("--policy", default="random", help="random, greedy (sampling baseline) or a checkpoint path")
+    ap.add_argument("--deterministic", action="store_true", help="checkpoint policy: mean actions, not samples")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--out", default="plan.png")
     args = ap.parse_args(argv)
@@ -107,9 +108,7 @@ def main(argv=None) -> int:
     elif args.policy == "greedy":
         act = greedy_policy(mdp, checker, args.seed)
     else:
-        from common.policy import load_numpy_policy
-
-        act = load_numpy_policy(args.policy)
+        act = checkpoint_policy(args.policy, deterministic=args.deterministic)
     records = record_episode(mdp, mdp.reset(args.seed), act, checker, args.steps)
     info = summary(records)
     title = f"{args.env}, {args.piles} piles, seed {args.seed}, {args.policy} policy: " + (
