@@ -18,6 +18,7 @@ import runpy
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -131,6 +132,20 @@ def die_with_parent(sig: int = signal.SIGTERM) -> None:
     expected = os.environ.get("HEXAPOD_PARENT_PID")
     if expected and os.getppid() != int(expected):  # the launcher died before prctl took effect
         os.kill(os.getpid(), sig)
+    threading.Thread(target=_exit_after_orphaned, args=(os.getppid(),), daemon=True).start()
+
+
+ORPHAN_GRACE = 10.0
+"""Seconds an orphaned child may take over its own clean shutdown before it is ended."""
+
+
+def _exit_after_orphaned(parent: int) -> None:
+    """Backstop of PR_SET_PDEATHSIG: with the launcher (and the Zenoh router it hosts) gone, a clean shutdown can
+    block in the bus (seen once under load: an actor still alive a minute later); end the process then."""
+    while os.getppid() == parent:
+        time.sleep(0.5)
+    time.sleep(ORPHAN_GRACE)
+    os._exit(70)
 
 
 def main(argv: list[str]) -> None:
