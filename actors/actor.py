@@ -37,8 +37,9 @@ from __future__ import annotations
 
 import os
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"  # before numpy is imported: one core per actor process
+from common.threads import one_thread  # noqa: E402
+
+one_thread()  # before numpy is imported: one core per actor process
 
 import argparse  # noqa: E402
 import signal  # noqa: E402

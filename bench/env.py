@@ -9,10 +9,9 @@ states (the TorchRL env is seeded like the core, so it walks them too). Timed pe
 
 from __future__ import annotations
 
-import os
+from common.threads import one_thread  # noqa: E402
 
-for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_v, "1")
+one_thread(force=False)
 
 import argparse  # noqa: E402
 import json  # noqa: E402

@@ -17,10 +17,9 @@ policy would), otherwise a uniform selector. Both are found through `PileMDP.pro
 
 from __future__ import annotations
 
-import os
+from common.threads import one_thread  # noqa: E402
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"  # before numpy is imported: one core per solver process
+one_thread()  # before numpy is imported: one core per solver process
 
 import argparse  # noqa: E402
 import json  # noqa: E402

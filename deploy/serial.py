@@ -14,14 +14,9 @@ from __future__ import annotations
 
 import os
 
-# Before numpy and torch load. Idle OpenMP/BLAS worker threads that spin-wait steal the 2 shared cores:
-# - OMP_WAIT_POLICY=PASSIVE: with other processes busy, a 2-thread PPO update ran 15-20x slower with OpenMP's
-#   default active waiting (bench.learner: 125-145 vs 2,450-2,500 samples/s, load ~3.5);
-# - MKL_NUM_THREADS=1: without it the last update of a run repeatedly took 10-100x its normal time (a native
-#   thread appeared and burnt CPU during it); OPENBLAS_NUM_THREADS=1: the env's numpy work is on tiny arrays.
-# torch's own thread count is still set by --threads (torch.set_num_threads overrides these at run time).
-for _var, _val in (("OMP_WAIT_POLICY", "PASSIVE"), ("OPENBLAS_NUM_THREADS", "1"), ("MKL_NUM_THREADS", "1")):
-    os.environ.setdefault(_var, _val)
+from common.threads import learner_threads  # noqa: E402
+
+learner_threads()  # before numpy and torch load (see common/threads.py)
 
 import argparse
 import functools

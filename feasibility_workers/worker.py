@@ -16,10 +16,9 @@ on `keys.metrics(run, "worker", id)`. SIGTERM/SIGINT: finish the current solve, 
 
 from __future__ import annotations
 
-import os
+from common.threads import one_thread  # noqa: E402
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"  # before numpy (and CasADi's BLAS) is imported: one core per worker process
+one_thread()  # before numpy (and CasADi's BLAS) is imported: one core per worker process
 
 import argparse  # noqa: E402
 import queue  # noqa: E402
@@ -41,8 +40,7 @@ from common.config import BusConfig  # noqa: E402
 
 def limit_threads() -> None:
     """One compute thread per process: BLAS variables (effective if set before numpy loads) and torch."""
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = "1"
+    one_thread()
     if "torch" in sys.modules:  # the worker never needs torch; do not pay its import just to configure it
         sys.modules["torch"].set_num_threads(1)
 

@@ -25,9 +25,9 @@ from __future__ import annotations
 
 import os
 
-# As deploy.serial (see there why): idle OpenMP threads must not spin on the 2 shared cores.
-for _var, _val in (("OMP_WAIT_POLICY", "PASSIVE"), ("OPENBLAS_NUM_THREADS", "1"), ("MKL_NUM_THREADS", "1")):
-    os.environ.setdefault(_var, _val)
+from common.threads import learner_threads  # noqa: E402
+
+learner_threads()  # before torch loads (see common/threads.py)
 
 import argparse  # noqa: E402
 import json  # noqa: E402

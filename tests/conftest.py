@@ -7,17 +7,15 @@ import itertools
 import os
 import sys
 
-# As in the actor and worker processes: one BLAS/OpenMP thread. On 2 shared cores, threaded BLAS on the small
-# matrices of the MDP (the 600 x 600 pile distances of a reset) is several times slower, not faster.
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-import pytest  # noqa: E402
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
+from common.threads import one_thread  # noqa: E402
+
+one_thread(force=False)  # before numpy loads, as in the actor and worker processes (see common/threads.py)
+
+import pytest  # noqa: E402
 from common.bus import free_endpoint, open_session, router  # noqa: E402
 
 _runs = itertools.count()
