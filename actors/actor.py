@@ -210,7 +210,7 @@ class Actor:
     policy: an actor from `common.policy.make_actor` (weights via `set_weights`)."""
 
     def __init__(self, env_cfg: EnvConfig, actor_id: str, policy, feasibility, sink, n_envs: int = 8,
-                 segment: int = 64, seed: int = 0, min_batch: int | None = None):
+                 segment: int = 64, seed: int = 0, min_batch: int | None = None, frames_ahead: int = 0):
         if env_cfg.max_piles > 32767:
             raise ValueError("pile indices travel as int16: max_piles must be < 32768")
         from common.policy import enable_field_cache
@@ -219,7 +219,11 @@ class Actor:
         enable_field_cache(policy, 2 * n_envs)  # each env keeps its field for a whole episode
         self.feas, self.sink, self.segment = feasibility, sink, segment
         self.min_batch = min_batch or n_envs
+        self.frames_ahead = frames_ahead
+        """Steps taken with one weights version after which the actor stops acting until newer weights are set
+        (0: never stops). Frames a slower learner would drop as too old are then not collected at all."""
         self.version = -1
+        self.steps_at_version = 0
         self.incarnation = int.from_bytes(os.urandom(6), "little")
         self.seq = 0
         self.steps = self.episodes = self.inferences = 0
@@ -236,14 +240,22 @@ class Actor:
         """Load an `export_actor_weights` dict; returns and records its version."""
         from common.policy import load_actor_weights
 
-        self.version = load_actor_weights(self.policy, weights)
+        version = load_actor_weights(self.policy, weights)
+        if version != self.version:
+            self.version, self.steps_at_version = version, self.steps
         return self.version
+
+    @property
+    def throttled(self) -> bool:
+        """True while `frames_ahead` steps have been taken with the current weights (see __init__)."""
+        return bool(self.frames_ahead) and self.steps - self.steps_at_version >= self.frames_ahead
 
     # ----- one loop ---------------------------------------------------------------------------------------------
     def step(self, timeout: float = 0.05) -> None:
-        """Act on the envs waiting for an action (when batching them is worth it), then collect verdicts; blocks
-        up to `timeout` s when there is nothing to act on."""
-        ready = self._ready()
+        """Act on the envs waiting for an action (when batching them is worth it and the actor is not
+        `throttled`), then collect verdicts; blocks up to `timeout` s when there is nothing to act on."""
+        act = not self.throttled
+        ready = self._ready() if act else []
         if self._worth_acting(ready):
             for i, action, log_prob in zip(ready, *self._infer(ready)):
                 env = self.envs[i]
@@ -253,7 +265,7 @@ class Actor:
                     self._commit(i, None)
                 else:
                     self.feas.submit(i, proposal.request)
-        for i, result in self.feas.poll(0.0 if self._worth_acting(self._ready()) else timeout):
+        for i, result in self.feas.poll(0.0 if act and self._worth_acting(self._ready()) else timeout):
             self._commit(i, result)
 
     def _ready(self) -> list[int]:
@@ -363,6 +375,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--segment", type=int, default=64, help="frames per env per RolloutBatch")
     p.add_argument("--max-episode-steps", type=int, default=0, help="episode cap (0: the environment's 300)")
+    p.add_argument("--frames-ahead", type=int, default=0,
+                   help="stop acting after this many steps with one weights version until newer weights arrive "
+                        "(0: never). Frames the learner would drop as too old are then not collected at all")
     p.add_argument("--metrics-period", type=float, default=b.metrics_period, help="seconds between metrics")
     p.add_argument("--set", nargs="*", default=[], metavar="policy.FIELD=VALUE",
                    help="PolicyConfig overrides, as the learner's (ppo.* entries are ignored here)")
@@ -414,7 +429,8 @@ def main(argv=None) -> int:
         else:
             feas = LocalFeasibility(tfm.kinematic_check)
         actor = Actor(env_cfg, a.id, make_actor(policy_cfg), feas, lambda m: pub.put(P.encode(m)), a.envs,
-                      a.segment, seed=a.seed * 1_000_003 + first.version)  # fresh episodes after a resume
+                      a.segment, seed=a.seed * 1_000_003 + first.version,  # fresh episodes after a resume
+                      frames_ahead=a.frames_ahead)
         actor.set_weights(first.state)
         print(f"[actor {a.id}] {a.envs} envs on {a.env}/{a.piles}, {a.feasibility}; weights v{actor.version}",
               flush=True)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from common.config import EnvConfig
-from common.observation import HEIGHT_SCALE, KNN
+from common.observation import HEIGHT_SCALE, KNN, REJECTIONS_CAP, REJECTIONS_SCALE
 from common.robot import TRIPODS, Hexapod, euler_to_matrix, plane_attitude
 from common.terrain import Terrain, make_terrain
 from common.transition import FeasibilityResult, Reason, TransitionRequest
@@ -25,6 +25,10 @@ BOUNDARY = "boundary"
 REASON_CODES: tuple[str, ...] = ("ok", BOUNDARY) + tuple(r.value for r in Reason if r is not Reason.OK)
 """Integer code of every step outcome, as written in the observation's "reason" entry."""
 MAX_RESETS = 1000
+STANCE_BISECTIONS = 10
+CANDIDATE_POOL = 32
+"""Box-metric candidates are ranked among this many horizontally nearest piles (a box half-length, 91 mm, holds
+~10 piles of a 600-pile field in each direction along it; 32 reach ~150 mm)."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +56,7 @@ class State:
     feet: np.ndarray  # (6, 3) last foothold of every leg; the stance tripod's rows are the contacts p^c
     tripod: int  # c: 0 → legs 1, 3, 5 in stance
     step: int = 0
+    rejections: int = 0  # proposals rejected since the last accepted one
 
     @property
     def stance_legs(self) -> np.ndarray:
@@ -90,6 +95,8 @@ class PileMDP:
         self.cfg = cfg or EnvConfig()
         if self.cfg.feasibility not in ("tfm", "kinematic"):
             raise ValueError(f"feasibility must be 'tfm' or 'kinematic', got {self.cfg.feasibility!r}")
+        if self.cfg.candidate_metric not in ("box", "euclidean"):
+            raise ValueError(f"candidate_metric must be 'box' or 'euclidean', got {self.cfg.candidate_metric!r}")
         self.robot = robot or Hexapod(self.cfg.robot)
         c = self.cfg
         self.scale = np.array([c.max_dcom_xy, c.max_dcom_xy, c.max_dcom_z, c.max_datt, c.max_datt])
@@ -117,15 +124,14 @@ class PileMDP:
         return State(episode, com, euler, feet, tripod=0)
 
     def _initial_pose(self, terrain: Terrain, start: np.ndarray):
-        """Stance feet on the piles nearest the box centres; attitude parallel to their plane; None if invalid."""
+        """Stance feet on the candidates of rank 0 (see `candidates`); attitude parallel to their plane; None if invalid."""
         robot, legs = self.robot, TRIPODS[0]
         near = terrain.piles[terrain.nearest(start, 1)[0], 2]
         com = np.array([start[0], start[1], near - robot.box_center[0, 2]])
         euler = np.zeros(3)
         feet = np.zeros((6, 3))
         for _ in range(2):  # feet → attitude → feet again at the tilted pose
-            centres = robot.box_center_world(np.arange(6), com, euler)
-            feet = terrain.piles[[terrain.nearest(p, 1)[0] for p in centres]]
+            feet = terrain.piles[[self.candidates(terrain, leg, com, euler, 1)[0] for leg in range(6)]]
             euler = plane_attitude(feet[legs])
             com = self._centre_stance(com, euler, feet[legs], legs)
         if np.any(np.abs(robot.box_coords(legs, feet[legs], com, euler)) > 1.0):
@@ -164,17 +170,17 @@ class PileMDP:
         if a.shape != (8,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be 8 finite values, got {action!r}")
         d = a[:5] * self.scale
+        if self.cfg.stance_projection:
+            d = d * self._stance_fraction(state, d)
         com = state.com + d[:3]
         euler = state.euler + np.array([d[3], d[4], 0.0])
         terrain = state.episode.terrain
         if not terrain.contains(com):
             return Proposal(None, com, euler, np.full(3, -1))
-        swing = state.swing_legs
-        centres = self.robot.box_center_world(swing, com, euler)
         n_p = self.cfg.n_candidates
         picks = np.empty(3, dtype=np.int64)
-        for j in range(3):
-            cand = terrain.nearest(centres[j], n_p)
+        for j, leg in enumerate(state.swing_legs):
+            cand = self.candidates(terrain, leg, com, euler, n_p)
             k = min(int(np.floor(len(cand) * (a[5 + j] + 1.0) / 2.0)), len(cand) - 1)
             picks[j] = cand[k]
         request = TransitionRequest(
@@ -183,6 +189,34 @@ class PileMDP:
             stance_tripod=state.tripod, duration=self.cfg.robot.step_duration,
         )  # fmt: skip
         return Proposal(request, com, euler, picks)
+
+    def _stance_fraction(self, state: State, d: np.ndarray) -> float:
+        """The largest t in [0, 1] (bisection, 1/2^STANCE_BISECTIONS) with the stance feet inside their boxes
+        at the pose moved by t·d (see EnvConfig.stance_projection). t = 0 is the current pose, which is inside."""
+        legs, feet = state.stance_legs, state.feet[state.stance_legs]
+
+        def inside(t: float) -> bool:
+            com = state.com + t * d[:3]
+            euler = state.euler + t * np.array([d[3], d[4], 0.0])
+            return bool(np.all(np.abs(self.robot.box_coords(legs, feet, com, euler)) <= 1.0))
+
+        if inside(1.0):
+            return 1.0
+        lo, hi = 0.0, 1.0
+        for _ in range(STANCE_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if inside(mid) else (lo, mid)
+        return lo
+
+    def candidates(self, terrain: Terrain, leg: int, com, euler, n: int) -> np.ndarray:
+        """The n piles "nearest" to `leg`'s box centre at pose (com, euler), nearest first, by
+        EnvConfig.candidate_metric."""
+        centre = self.robot.box_center_world([leg], com, euler)[0]
+        if self.cfg.candidate_metric == "euclidean":
+            return terrain.nearest(centre, n)
+        pool = terrain.nearest(centre, max(n, CANDIDATE_POOL))
+        u = self.robot.box_coords(np.full(len(pool), leg), terrain.piles[pool], com, euler)
+        return pool[np.argsort(np.abs(u).max(axis=1), kind="stable")[:n]]
 
     def commit(self, state: State, proposal: Proposal, result: FeasibilityResult | None) -> StepResult:
         """Apply the verdict: feasible → s'_{t+1}, tripods swap; otherwise the state stays. Rewards eq. (4)–(5)."""
@@ -202,7 +236,7 @@ class PileMDP:
             feet[state.swing_legs] = proposal.request.swing_feet
             nxt = State(state.episode, proposal.com, proposal.euler, feet, 1 - state.tripod, state.step + 1)
         else:
-            nxt = replace(state, step=state.step + 1)
+            nxt = replace(state, step=state.step + 1, rejections=state.rejections + 1)
         success = self.reached(nxt)
         reward = penalty + self.distance_reward(nxt) + (c.reward_goal if success else 0.0)
         truncated = (not success) and nxt.step >= c.max_steps
@@ -232,8 +266,7 @@ class PileMDP:
         half = 0.5 * (x1 - x0)
         centre = np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)])
         swing = state.swing_legs
-        centres = robot.box_center_world(swing, state.com, state.euler)
-        local_idx = np.stack([terrain.nearest(p, c.n_local) for p in centres])
+        local_idx = np.stack([self.candidates(terrain, leg, state.com, state.euler, c.n_local) for leg in swing])
         local_box = robot.box_coords(np.repeat(swing, c.n_local), terrain.piles[local_idx.ravel()], state.com, state.euler)
         stance = state.feet[state.stance_legs]
         com_n = np.array([(state.com[0] - centre[0]) / half, (state.com[1] - centre[1]) / half, state.com[2] / HEIGHT_SCALE])
@@ -245,6 +278,7 @@ class PileMDP:
             [state.tripod],
             np.array([state.com[0] - x0, x1 - state.com[0], state.com[1] - y0, y1 - state.com[1]]) / half,
             [state.step / c.max_steps],
+            [min(state.rejections / REJECTIONS_SCALE, REJECTIONS_CAP)],
         ])  # fmt: skip
         return {
             "piles": ep.piles_obs,

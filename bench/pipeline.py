@@ -1,7 +1,7 @@
 """The whole training pipeline, measured in one run (`python -m bench.pipeline`, ~5 min with the defaults).
 
 1. The feasibility pool alone (bench.pool's replay of fixed requests, no learner competing): pool_w1_req_s,
-   pool_w2_req_s.
+   pool_w2_req_s, each the median of --pool-rounds rounds that alternate 1 and 2 workers.
 2. deploy.serial (one process: envs + in-process TFM + PPO) for --steps env steps: serial_steps_s.
 3. deploy.local with 1 and 2 workers (router in the launcher, learner, --actors actors) for the same steps and
    PPO settings: local_w1_steps_s, local_w2_steps_s; from the w2 run, busy_fraction_w2 (share of the workers'
@@ -76,15 +76,21 @@ def _event_rate(run_dir: str, tag: str = "loss/policy") -> float:
     return (events[-1].step - events[0].step) / (events[-1].wall_time - events[0].wall_time)
 
 
-def measure_pool(n_requests: int, concurrency: int) -> dict:
+def measure_pool(n_requests: int, concurrency: int, rounds: int) -> dict:
+    """The pool alone, 1 and 2 workers alternately for `rounds` rounds (this machine is shared and noisy); each
+    pool size's median round is reported, all rounds are kept."""
     requests = make_requests(n_requests)
     endpoint = free_endpoint()
-    out = {}
+    runs: dict[int, list[dict]] = {1: [], 2: []}
     with router(endpoint):
-        for m in (1, 2):
-            out[m] = r = pool_bench(endpoint, m, requests, concurrency)
-            print(f"[pipeline] pool w{m}: {r['req_s']:.1f} req/s (other load {r['other_load_cores']:.2f} cores)",
-                  flush=True)
+        for k in range(rounds):
+            for m in (1, 2):
+                runs[m].append(r := pool_bench(endpoint, m, requests, concurrency))
+                print(f"[pipeline] pool round {k + 1}/{rounds} w{m}: {r['req_s']:.1f} req/s "
+                      f"(other load {r['other_load_cores']:.2f} cores)", flush=True)
+    out = {m: sorted(rs, key=lambda r: r["req_s"])[len(rs) // 2] for m, rs in runs.items()}
+    for m, rs in runs.items():
+        out[m]["rounds_req_s"] = [round(r["req_s"], 1) for r in rs]
     return out
 
 
@@ -125,13 +131,14 @@ def main(argv=None) -> int:
     p.add_argument("--env", default="E1")
     p.add_argument("--pool-requests", type=int, default=400)
     p.add_argument("--concurrency", type=int, default=16, help="requests outstanding in the pool replay")
+    p.add_argument("--pool-rounds", type=int, default=3, help="alternating 1- and 2-worker pool measurements")
     p.add_argument("--serial-threads", type=int, default=1,
                    help="torch threads of deploy.serial (0: torch's default; the local learner uses 1)")
     p.add_argument("--set", nargs="*", default=POLICY_SET, metavar="SECTION.FIELD=VALUE",
                    help="initial policy / PPO overrides for serial and local runs (default %(default)s)")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
-    pool = measure_pool(a.pool_requests, a.concurrency)
+    pool = measure_pool(a.pool_requests, a.concurrency, a.pool_rounds)
     with tempfile.TemporaryDirectory(prefix="bench_pipeline_") as tmp:
         serial = measure_serial(a, tmp)
         local = {m: measure_local(a, tmp, m) for m in (1, 2)}
@@ -144,6 +151,7 @@ def main(argv=None) -> int:
         "cpu_share": {k: round(v, 3) for k, v in w2["cpu_share"].items()},
         "cores_w2": {k: round(v, 3) for k, v in w2["cores"].items()},
         "ratio_pool_w2_w1": round(pool[2]["req_s"] / pool[1]["req_s"], 3),
+        "pool_rounds_req_s": {m: pool[m]["rounds_req_s"] for m in (1, 2)},
         "ratio_local_w2_w1": round(w2["steps_s"] / w1["steps_s"], 3),
         "ratio_local_w2_serial": round(w2["steps_s"] / serial["steps_s"], 3),
         "ratio_local_w1_serial": round(w1["steps_s"] / serial["steps_s"], 3),
@@ -158,7 +166,7 @@ def main(argv=None) -> int:
                              "local_w2": round(w2["other_load_cores"], 2)},
         "settings": {"steps": a.steps, "frames_per_batch": a.frames_per_batch, "actors": a.actors, "envs": a.envs,
                      "env": a.env, "set": a.set, "serial_threads": a.serial_threads,
-                     "pool_requests": a.pool_requests, "concurrency": a.concurrency},
+                     "pool_requests": a.pool_requests, "concurrency": a.concurrency, "pool_rounds": a.pool_rounds},
         "bench_wall_s": round(time.perf_counter() - t0, 1), "load_avg_1min": round(os.getloadavg()[0], 2),
     }
     print(json.dumps(out))

@@ -116,8 +116,24 @@ class EnvConfig:
     n_candidates: int = 5
     """n_p of eq. (3): the selector k picks among this many piles nearest to a swing leg's box centre. Not in the
     paper. The box holds ~3 piles of a 600-pile field; beyond the 5th nearest a pile is rarely inside it."""
+    candidate_metric: str = "box"
+    """How "nearest to the box centre" of eq. (3) ranks piles. "box": by the largest |box coordinate| (the
+    ∞-norm of the pile's position in the leg's box, divided by the half-sizes), so every pile inside the box
+    ranks before every pile outside it; "euclidean": horizontal distance (the literal reading). The box is
+    48 × 182 × 38 mm while piles are ~50 mm apart, so the Euclidean-nearest pile often lies outside it across the
+    narrow side: on E1 a zero move with rank-0 footholds passes the kinematic check 43 % of the time with
+    "euclidean", 83 % with "box" (60 starts)."""
+    stance_projection: bool = True
+    """Not in the paper. The body move (ΔCoM, Δroll, Δpitch) of an action is shortened along its direction to the
+    largest fraction that keeps the stance feet inside their boxes (eq. 7 at the end pose), as eq. (3) maps the
+    selectors onto real piles: a move the stance legs cannot make becomes the longest one they can. Without it
+    PPO learns means that are infeasible but whose noisy samples sometimes pass (a rejection only costs one step),
+    and the deterministic (mean-action) policy of the evaluation protocol then repeats a rejected action forever:
+    E1/kinematic after 80k steps, 70 % success sampled vs 3 % deterministic (30 episodes). The TFM still checks
+    everything, including the stance boxes along the motion."""
     n_local: int = 16
-    """Piles around each swing leg's current box centre given to the policy's foothold head."""
+    """Piles around each swing leg's current box centre given to the policy's foothold head, ranked like the
+    candidates (`candidate_metric`)."""
     max_dcom_xy: float = 40 * MM
     """Action scale: |ΔCoM_x|, |ΔCoM_y| at most this per step (the stance boxes allow ~50 mm of travel)."""
     max_dcom_z: float = 15 * MM
@@ -173,11 +189,13 @@ class PolicyConfig:
     """FC1, FC2, FC3 widths; FC1 takes [mean-pool, max-pool of the node embeddings, proprio, leg features]."""
     fc4_cells: int = 128
     """FC4 width; FC4 takes [FC3 output, O1 output, leg features] and feeds O2 (the 3 foothold selectors)."""
-    init_log_std: float = -1.6
-    """Initial log σ of the standalone scale (σ ≈ 0.2). TorchRL's default 0 (σ = 1, ppo_mujoco) makes the initial
-    tanh-Gaussian nearly uniform on (-1, 1)^8, and uniformly random actions are almost never feasible here
-    (ΔCoM up to 50 mm, Δroll/Δpitch up to 10° per step): measured on E1/kinematic, σ = 1 → <1 % of steps
-    accepted and no learning in 20k steps; σ = 0.37 → 15 %; σ = 0.2 → 26 % at the start, 45–60 % after 60k."""
+    init_log_std: tuple[float, ...] = (-0.9, -0.9, -2.3, -2.3, -2.3, -1.6, -1.6, -1.6)
+    """Initial log σ of the standalone scale, per action entry (ΔCoM x, y, z, Δroll, Δpitch, 3 selectors), or one
+    value for all. PPO moves the mean by about a clip's worth of σ per update, so the ΔCoM_xy mean (which must grow
+    to ~0.5 to walk) needs a wide σ (0.4, i.e. 16 mm), while noise in ΔCoM_z and the attitude pushes the stance
+    feet out of their 38 mm-tall boxes and only costs rejections (σ 0.1). Measured on E1/kinematic: one σ = 0.2
+    for all → acceptance 45–70 % but success ≤ 2 % after 200k steps (tiny safe steps); one σ = 0.6 → 3–6 %
+    acceptance and no learning; TorchRL's default σ = 1 → <1 % accepted."""
     scale_lb: float = 1e-4
     """Lower bound of σ (tensordict's default; ppo_mujoco uses 1e-8)."""
     init_selector_loc: float = -1.2
@@ -206,10 +224,9 @@ class PPOConfig:
     mini_batch_size: int = 512
     """Frames per gradient step. Reference 64; raised because the cost of a minibatch is dominated by encoding its
     distinct pile fields (~20 in a 2048-frame batch), which 64 frames would barely amortise."""
-    lr: float = 1e-3
-    """Adam learning rate. Reference 3e-4 at 64-frame minibatches (320 steps per 2048 frames); with 512-frame
-    minibatches (40 steps) 1e-3 learned as fast per frame as 128-frame minibatches at 3e-4, in a third of the
-    time (E1/kinematic, 60k steps)."""
+    lr: float = 3e-4
+    """Adam learning rate (reference 3e-4). 1e-3 kept the approximate KL at 0.05–0.1 per update and the clip
+    fraction near 0.5, and reached no higher success (E1/kinematic, 100k steps: 50 % vs 56 % sampled)."""
     adam_eps: float = 1e-5
     """Adam ε (reference 1e-5)."""
     anneal_lr: bool = True
@@ -315,7 +332,7 @@ def parse_overrides(items: list[str]) -> dict[str, dict]:
         if isinstance(default, bool):
             typed = value.lower() in ("1", "true", "yes")
         elif isinstance(default, tuple):
-            typed = tuple(int(x) for x in value.split(","))
+            typed = tuple(type(default[0])(x) for x in value.split(","))
         else:
             typed = type(default)(value)
         out[section][name] = typed

@@ -322,13 +322,23 @@ class ValueNet(nn.Module):
         return v.reshape(*lead, 1)
 
 
+def init_log_std(cfg: PolicyConfig) -> torch.Tensor:
+    """PolicyConfig.init_log_std as an (ACTION_DIM,) tensor (one value is broadcast)."""
+    v = torch.as_tensor(cfg.init_log_std, dtype=torch.get_default_dtype()).reshape(-1)
+    if v.numel() not in (1, ACTION_DIM):
+        raise ValueError(f"init_log_std needs 1 or {ACTION_DIM} values, got {cfg.init_log_std!r}")
+    return v.expand(ACTION_DIM).clone()
+
+
 class _GaussianPolicy(nn.Module):
     """PolicyNet followed by the standalone scale: observation → (loc, scale)."""
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         self.net = PolicyNet(cfg)
-        self.scale = AddStateIndependentNormalScale(ACTION_DIM, scale_lb=cfg.scale_lb, init_value=cfg.init_log_std)
+        self.scale = AddStateIndependentNormalScale(ACTION_DIM, scale_lb=cfg.scale_lb)
+        with torch.no_grad():
+            self.scale.state_independent_scale.copy_(init_log_std(cfg))
 
     def forward(self, *obs):
         return self.scale(self.net(*obs))

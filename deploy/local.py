@@ -76,6 +76,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     return a
 
 
+def frames_ahead(a: argparse.Namespace) -> int:
+    """Steps an actor takes with one weights version before it waits for the next: enough for the actors left
+    after one dies to fill a batch, plus what its envs may hold in unfinished segments. An actor then never runs
+    far ahead of a learner slower than the envs (the learner would drop those frames as too old)."""
+    return -(-a.frames_per_batch // max(1, a.actors - 1)) + a.envs_per_actor * a.segment
+
+
 def make_children(a: argparse.Namespace, endpoint: str) -> list[Child]:
     run_dir = os.path.join(a.logdir, a.name)
     logs = os.path.join(run_dir, "logs")
@@ -94,7 +101,7 @@ def make_children(a: argparse.Namespace, endpoint: str) -> list[Child]:
     for i in range(a.actors):
         cmd = ["actors.actor", *common, *env, "--id", f"a{i}", "--envs", str(a.envs_per_actor),
                "--seed", str(a.seed * 1000 + i), "--segment", str(a.segment),
-               "--max-episode-steps", str(a.max_episode_steps), *over]
+               "--max-episode-steps", str(a.max_episode_steps), "--frames-ahead", str(frames_ahead(a)), *over]
         out.append(Child(f"actor a{i}", "actor", cmd, os.path.join(logs, f"actor_a{i}.log")))
     for i in range(a.workers if a.feasibility == "tfm" else 0):
         cmd = ["feasibility_workers.worker", *common, "--id", f"w{i}"]

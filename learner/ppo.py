@@ -226,7 +226,8 @@ class PPOLearner:
         # critic first: with a shared encoder its state holds no actor entries, so order does not matter
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
-        self.optim.load_state_dict(state["optim"])
+        if state["optim"] is not None:  # None in a shipped checkpoint (deploy.ship): Adam restarts
+            self.optim.load_state_dict(state["optim"])
         cnt = state["counters"]
         self.updates, self.frames, self.grad_steps = int(cnt["updates"]), int(cnt["frames"]), int(cnt["grad_steps"])
         ckpt.set_rng_state(state["rng"], {"minibatch": self.generator})

@@ -139,8 +139,11 @@ def test_observation_layout(mdp):
     n = s.episode.terrain.n
     assert o["pile_mask"].sum() == n and not o["piles"][n:].any()
     assert np.all(o["knn"][:n] < n)
-    d = np.linalg.norm(s.episode.terrain.piles[o["local_idx"][0], :2] - mdp.robot.box_center_world(s.swing_legs[:1], s.com, s.euler)[0, :2], axis=1)
-    assert np.all(np.diff(d) >= 0)
+    # local piles are ranked like the foothold candidates: by the ∞-norm of their box coordinates
+    np.testing.assert_array_equal(o["local_idx"][:, : CFG.n_candidates],
+                                  [mdp.candidates(s.episode.terrain, leg, s.com, s.euler, CFG.n_candidates)
+                                   for leg in s.swing_legs])
+    assert np.all(np.diff(np.abs(o["local_rel"]).max(-1), axis=1) >= 0)
 
 
 def test_same_seed_same_actions_same_trajectory():
@@ -207,3 +210,58 @@ def test_bad_action_is_rejected(mdp):
         mdp.propose(hand_state(mdp), np.full(8, np.nan))
     with pytest.raises(ValueError, match="feasibility"):
         make_env("E1", feasibility="magic")
+
+
+def test_box_metric_ranks_piles_inside_the_box_first(mdp):
+    """A pile 28 mm off the box centre across the box's narrow side (half 23.8 mm: outside) is nearer than one
+    60 mm off along its long side (half 91 mm: inside); the box metric ranks the inside one first."""
+    com = np.array([0.6, 0.6, 0.088])
+    leg = TRIPODS[1][0]
+    centre = mdp.robot.box_center_world([leg], com, np.zeros(3))[0]
+    radial = mdp.robot.leg_rot[leg][0]  # leg-frame x (the box's narrow side) in the level body = world frame
+    along = mdp.robot.leg_rot[leg][1]
+    outside = centre + 0.028 * radial
+    inside = centre + 0.060 * along
+    s = hand_state(mdp, extra_piles=[[*outside[:2], 0.0], [*inside[:2], 0.0]])
+    terrain = s.episode.terrain
+    n = len(terrain.piles)
+    box = mdp.candidates(terrain, leg, com, np.zeros(3), 3)
+    euclid = PileMDP(EnvConfig(candidate_metric="euclidean")).candidates(terrain, leg, com, np.zeros(3), 3)
+    assert list(box[:3]) == [leg, n - 1, n - 2]
+    assert list(euclid[:3]) == [leg, n - 2, n - 1]
+    assert mdp.robot.in_box(leg, terrain.piles[n - 1], com, np.zeros(3))
+    assert not mdp.robot.in_box(leg, terrain.piles[n - 2], com, np.zeros(3))
+
+
+def test_stance_projection_shortens_the_move_to_the_box_edge(mdp):
+    """A full diagonal move would take a stance foot out of its box: with the projection the body moves along
+    the same direction to the box edge (within 1/2^10 of the move), without it the whole way."""
+    s = hand_state(mdp)
+    a = np.array([1.0, 1.0, 0.5, 0.0, 0.0, -1, -1, -1])
+    full = a[:3] * [CFG.max_dcom_xy, CFG.max_dcom_xy, CFG.max_dcom_z]
+    p = mdp.propose(s, a)
+    d = p.com - s.com
+    t = np.linalg.norm(d) / np.linalg.norm(full)
+    assert 0.2 < t < 1.0
+    np.testing.assert_allclose(d / np.linalg.norm(d), full / np.linalg.norm(full), atol=1e-12)
+    legs = s.stance_legs
+    u = np.abs(mdp.robot.box_coords(legs, s.feet[legs], p.com, p.euler)).max()
+    u_more = np.abs(mdp.robot.box_coords(legs, s.feet[legs], s.com + full * (t + 2.0**-9), p.euler)).max()
+    assert u <= 1.0 < u_more
+    raw = PileMDP(EnvConfig(stance_projection=False)).propose(s, a)
+    np.testing.assert_allclose(raw.com - s.com, full)
+
+
+def test_rejections_enter_the_observation_and_reset_on_acceptance(mdp):
+    from common.observation import PROPRIO_LAYOUT
+
+    names = [n for n, k in PROPRIO_LAYOUT for _ in range(k)]
+    i = names.index("rejections")
+    s = mdp.reset(3)
+    assert mdp.observe(s)["proprio"][i] == 0.0
+    no = FeasibilityResult(False, Reason.DYNAMICS)
+    for _ in range(2):
+        s = mdp.commit(s, mdp.propose(s, np.zeros(8)), no).state
+    assert s.rejections == 2 and mdp.observe(s)["proprio"][i] == pytest.approx(0.2)
+    s = mdp.commit(s, mdp.propose(s, np.array([0.2, 0, 0, 0, 0, -1, -1, -1])), ok()).state
+    assert s.rejections == 0 and mdp.observe(s)["proprio"][i] == 0.0

@@ -16,6 +16,7 @@ from common.policy import (
     action_distribution_params,
     deterministic,
     export_actor_weights,
+    init_log_std,
     load_actor_weights,
     make_actor,
     make_critic,
@@ -198,7 +199,7 @@ def test_initial_policy_and_std():
     torch.manual_seed(0)
     a = make_actor(CFG)
     loc, scale = action_distribution_params(a, obs_batch(n_frames=4))
-    torch.testing.assert_close(scale, torch.full_like(scale, math.exp(CFG.init_log_std)))
+    torch.testing.assert_close(scale, torch.exp(init_log_std(CFG)).expand_as(scale))
     sel = loc[:, 5:]
     torch.testing.assert_close(sel, torch.full_like(sel, CFG.init_selector_loc), atol=0.05, rtol=0)
 

@@ -30,7 +30,7 @@ from learner.ppo import REQUIRED_KEYS
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = EnvConfig(feasibility="kinematic", max_steps=12)
 """Short episodes, so that segments hold several episodes and resets."""
-POLICY = PolicyConfig(init_selector_loc=-1.2, init_log_std=-1.6)
+POLICY = PolicyConfig(init_selector_loc=-1.2, init_log_std=(-1.6,))
 """Nearest-pile footholds and small steps: ~40 % of proposals pass the endpoint check and reach the NLP."""
 
 
@@ -86,6 +86,24 @@ def test_segment_layout_is_what_ppo_needs(tfm):
     steps, success = batch["next", "step_count"].squeeze(-1), batch["next", "success"].squeeze(-1)
     assert steps.max() <= ENV.max_steps
     assert ((steps[done] == ENV.max_steps) | success[done]).all(), "an episode ends at the cap or the target"
+
+
+def test_actor_waits_for_new_weights_after_frames_ahead_steps(tfm):
+    """With frames_ahead = 10 the actor stops acting after 10 steps (plus the verdicts in flight) with one
+    weights version, collects nothing more while it waits, and goes on when newer weights arrive."""
+    actor = make_local_actor(tfm, "a0", lambda m: None, n_envs=2, segment=4, version=0)
+    actor.frames_ahead = 10
+    for _ in range(200):
+        actor.step(timeout=0.0)
+    assert actor.throttled and 10 <= actor.steps <= 10 + 2 and actor.in_flight == 0
+    stopped = actor.steps
+    actor.set_weights(export_actor_weights(actor.policy, 0))  # the same version again: still waiting
+    actor.step(timeout=0.0)
+    assert actor.steps == stopped
+    actor.set_weights(export_actor_weights(actor.policy, 1))
+    for _ in range(5):
+        actor.step(timeout=0.0)
+    assert actor.steps > stopped
 
 
 def test_rollouts_arrive_once_in_per_actor_order(zenoh_hub, run_name, tfm):

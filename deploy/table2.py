@@ -1,0 +1,158 @@
+"""The paper's Table 2, re-measured next to the published numbers (`python -m deploy.table2`).
+
+    python -m deploy.table2 [--checkpoints checkpoints] [--episodes 100] [--seed 1] \\
+        [--out-md table2.md] [--out-json table2.json] [--workers K] [--max-steps 300]
+
+Grid: E1, E2, E3 × Np 600 / 500 / 400 × policy trained with / without the TFM, plus E4 (its one fixed course).
+Each cell is `deploy.evaluate.evaluate` (same protocol and seeds). The policy of a cell is
+<checkpoints>/<ENV>_<tfm|kinematic>/checkpoint.pt, one per environment and training mode, evaluated at every Np.
+A TFM-trained policy is evaluated with the TFM; a kinematic-trained one with the kinematic model, and its ATR
+(share of its accepted transitions the full TFM accepts) is reported. E4 uses the E3 checkpoint when there is
+no E4 one (the paper gives no E4 numbers). A missing checkpoint leaves its cells "—" with a note.
+
+Writes the Markdown table (each cell: ours (paper)) and a JSON file; prints the Markdown, and on the last line
+a JSON summary.
+"""
+
+from __future__ import annotations
+
+from common.threads import one_thread
+
+one_thread()
+
+import argparse
+import json
+import os
+import sys
+
+from deploy.evaluate import evaluate
+
+ENVS = ("E1", "E2", "E3")
+PILES = (600, 500, 400)
+MODES = ("tfm", "kinematic")
+METRICS = ("AER", "AES", "ASR", "ATR")
+MODE_LABEL = {"tfm": "with TFM", "kinematic": "without TFM"}
+
+_P = {  # Table 2 of the seed paper: Np -> metric -> (E1 with, E1 without, E2 with, E2 without, E3 with, E3 without)
+    600: {"AER": (2.085, 8.285, 1.137, 7.213, 0.466, 6.592), "AES": (0.035, 0.009, 0.041, 0.052, 0.081, 0.092),
+          "ASR": (1.00, 1.00, 1.00, 1.00, 0.99, 1.00), "ATR": (None, 0.42, None, 0.36, None, 0.37)},
+    500: {"AER": (1.723, 7.982, 1.077, 6.514, -0.890, 6.558), "AES": (0.047, 0.010, 0.061, 0.093, 0.148, 0.114),
+          "ASR": (1.00, 1.00, 1.00, 1.00, 0.95, 0.99), "ATR": (None, 0.35, None, 0.29, None, 0.31)},
+    400: {"AER": (0.683, 7.234, -0.103, 6.125, -2.358, 5.918), "AES": (0.112, 0.031, 0.174, 0.104, 0.270, 0.113),
+          "ASR": (0.99, 1.00, 0.97, 0.99, 0.92, 0.98), "ATR": (None, 0.28, None, 0.30, None, 0.26)},
+}
+PAPER: dict[tuple[int, str, str], dict[str, float | None]] = {
+    (np_, env, mode): {m: _P[np_][m][2 * e + k] for m in METRICS}
+    for np_ in PILES for e, env in enumerate(ENVS) for k, mode in enumerate(MODES)
+}
+"""(Np, env, "tfm" | "kinematic") -> {AER, AES, ASR, ATR} of the paper's Table 2 (shares as fractions)."""
+
+
+def checkpoint_for(root: str, env: str, mode: str) -> tuple[str | None, str, str]:
+    """(path or None, environment the policy was trained on, note) for `env` in `mode`; E4 falls back to E3."""
+    path = os.path.join(root, f"{env}_{mode}", "checkpoint.pt")
+    if os.path.isfile(path):
+        return path, env, ""
+    if env == "E4":
+        e3 = os.path.join(root, f"E3_{mode}", "checkpoint.pt")
+        if os.path.isfile(e3):
+            return e3, "E3", f"E4 {MODE_LABEL[mode]}: no {path}, evaluated the E3 policy {e3}"
+    return None, env, f"{env} {MODE_LABEL[mode]}: no checkpoint {path}"
+
+
+def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps: int) -> dict:
+    cells, notes = [], []
+    for env in (*ENVS, "E4"):
+        for mode in MODES:
+            path, policy_env, note = checkpoint_for(root, env, mode)
+            if note:
+                notes.append(note)
+            for piles in (PILES if env != "E4" else (600,)):
+                cell = {"env": env, "piles": piles if env != "E4" else None, "trained": mode, "evaluated": mode,
+                        "policy_env": policy_env, "checkpoint": path, "paper": PAPER.get((piles, env, mode)),
+                        "ours": None}
+                if path is not None:
+                    where = f"Np={piles}" if env != "E4" else "fixed course"
+                    print(f"[table2] {env} {where} {MODE_LABEL[mode]}: {path}", file=sys.stderr, flush=True)
+                    try:
+                        cell["ours"] = evaluate(path, env, piles, episodes, seed, mode, workers, max_steps)["aggregate"]
+                    except (ValueError, FileNotFoundError) as exc:
+                        notes.append(f"{env} {where} {MODE_LABEL[mode]}: evaluation failed: {exc}")
+                cells.append(cell)
+    config = {"checkpoints": os.path.abspath(root), "episodes": episodes, "seed": seed, "max_steps": max_steps}
+    return {"config": config, "cells": cells, "notes": notes}
+
+
+def _fmt(metric: str, v: float | None) -> str:
+    if v is None:
+        return "–"
+    if metric in ("ASR", "ATR", "acceptance"):
+        return f"{100 * v:.0f}%"
+    return f"{v:.1f}" if metric == "mean_steps" else f"{v:.3f}"
+
+
+def _cell(metric: str, cell: dict | None) -> str:
+    if cell is None:
+        return ""
+    paper = cell["paper"][metric] if cell["paper"] else None
+    ours = "—" if cell["ours"] is None else _fmt(metric, cell["ours"][metric])
+    return f"{ours} ({_fmt(metric, paper)})" if cell["paper"] else ours
+
+
+def markdown(result: dict) -> str:
+    c = result["config"]
+    find = {(x["env"], x["piles"], x["trained"]): x for x in result["cells"]}
+    cols = [(env, mode) for env in ENVS for mode in MODES]
+    lines = [
+        f"# Table 2: ours (paper)\n\n{c['episodes']} episodes per cell, evaluation seed {c['seed']}, deterministic "
+        f"policy, {c['max_steps']}-step cap; checkpoints under `{c['checkpoints']}`. AES = steps / start–target "
+        "distance (mm); ATR = share of accepted transitions the full TFM accepts (policies trained without it). "
+        "— : no checkpoint; – : not applicable.\n",
+        "| Np | Metric | " + " | ".join(f"{e} {MODE_LABEL[m]}" for e, m in cols) + " |",
+        "|---|---|" + "---|" * len(cols),
+    ]
+    for piles in PILES:
+        for metric in METRICS:
+            row = [_cell(metric, find.get((e, piles, m))) for e, m in cols]
+            lines.append(f"| {piles if metric == 'AER' else ''} | {metric} | " + " | ".join(row) + " |")
+    lines += ["", "## E4 (fixed course; the paper gives no numbers)", "",
+              "| Metric | " + " | ".join(MODE_LABEL[m] for m in MODES) + " |", "|---|" + "---|" * len(MODES)]
+    e4 = [find[("E4", None, m)] for m in MODES]
+    lines.append("| policy | " + " | ".join(f"{x['policy_env']} {MODE_LABEL[x['trained']]}" if x["checkpoint"] else "—"
+                                          for x in e4) + " |")
+    for metric in (*METRICS, "AES_success", "mean_steps", "acceptance"):
+        ours = [find[("E4", None, m)]["ours"] for m in MODES]
+        lines.append(f"| {metric} | " + " | ".join("—" if o is None else _fmt(metric, o[metric]) for o in ours) + " |")
+    if result["notes"]:
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in result["notes"]]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m deploy.table2", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoints", default="checkpoints", help="root holding <ENV>_<tfm|kinematic>/checkpoint.pt")
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out-md", default="table2.md")
+    ap.add_argument("--out-json", default="table2.json")
+    ap.add_argument("--workers", type=int, default=None, help="evaluation processes (default: os.cpu_count())")
+    ap.add_argument("--max-steps", type=int, default=300)
+    a = ap.parse_args(argv)
+    if a.episodes < 1:
+        ap.error("--episodes must be at least 1")
+    result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, a.max_steps)
+    md = markdown(result)
+    for path, text in ((a.out_md, md), (a.out_json, json.dumps(result, indent=1))):
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(path, "w") as f:
+            f.write(text)
+    print(md)
+    evaluated = sum(c["ours"] is not None for c in result["cells"])
+    print(json.dumps({"out_md": a.out_md, "out_json": a.out_json, "cells": len(result["cells"]),
+                      "evaluated": evaluated, "notes": result["notes"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,186 @@
+"""deploy.evaluate: the metric functions on episodes whose answers are known by hand, and the CLI on a checkpoint."""
+
+import itertools
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from actors.episode import record_episode
+from actors.mdp import PileMDP
+from common.config import EnvConfig
+from common.transition import FeasibilityResult, Reason
+from deploy import evaluate as ev
+
+
+def accept(request):
+    return FeasibilityResult(True, Reason.OK)
+
+
+def reject(request):
+    return FeasibilityResult(False, Reason.KINEMATIC_END)
+
+
+def alternating():
+    """Feasible on the 1st, 3rd, ... call; dynamics-infeasible on the others."""
+    calls = itertools.count()
+
+    def check(request):
+        ok = next(calls) % 2 == 0
+        return FeasibilityResult(ok, Reason.OK if ok else Reason.DYNAMICS)
+
+    return check
+
+
+def straight(obs, state):
+    """Full-length CoM steps (max_dcom_xy) straight at the target centre, no height or attitude change."""
+    to_target = state.episode.target - state.com[:2]
+    a = np.zeros(8)
+    a[:2] = to_target / np.linalg.norm(to_target)
+    a[5:] = -1.0
+    return a
+
+
+SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "checkpoints")
+
+
+@pytest.fixture(scope="module")
+def checkpoint():
+    """The shipped E1 policy trained with the TFM (deploy.ship wrote it without optimizer state)."""
+    return os.path.join(SHIPPED, "E1_tfm", "checkpoint.pt")
+
+
+@pytest.fixture(scope="module")
+def walk():
+    """(cfg, D, n, rows): the straight walk with an always-accept checker reaches the target area after
+    n = ceil((D - radius) / step) steps, D the start–target distance."""
+    cfg = EnvConfig(kind="E1", n_piles=400)
+    mdp = PileMDP(cfg)
+    state = mdp.reset(ev.episode_seed(0, 0))
+    d, step = state.episode.start_target_dist, cfg.max_dcom_xy
+    frac = (d - cfg.target_radius) / step
+    assert abs(frac - round(frac)) > 1e-3  # no tie at the target edge
+    records = record_episode(mdp, state, straight, accept)
+    return cfg, d, math.ceil(frac), ev.episode_metrics(records, full_check=alternating())
+
+
+@pytest.fixture(scope="module")
+def stuck():
+    """Every proposal rejected for the kinematics: 7 steps (the cap), the state never moves."""
+    cfg = EnvConfig(kind="E1", n_piles=400, max_steps=7)
+    mdp = PileMDP(cfg)
+    records = record_episode(mdp, mdp.reset(ev.episode_seed(0, 1)), straight, reject)
+    return cfg, ev.episode_metrics(records, full_check=accept)
+
+
+def test_straight_walk_by_hand(walk):
+    cfg, d, n, row = walk
+    step = cfg.max_dcom_xy
+    # eq. (5) after the k-th step: -(remaining / D)^2, plus the goal bonus at the last one
+    reward = sum(-(((d - k * step) / d) ** 2) for k in range(1, n + 1)) + cfg.reward_goal
+    assert (row["steps"], row["accepted"], row["success"]) == (n, n, True)
+    assert row["reward"] == pytest.approx(reward, rel=1e-6)
+    assert row["start_target_mm"] == pytest.approx(d * 1e3)
+    assert row["aes"] == pytest.approx(n / (d * 1e3))
+    assert row["final_dist_mm"] == pytest.approx((d - n * step) * 1e3, abs=1e-3)
+    assert row["reasons"] == {"ok": n}
+    # the alternating full check passes the 1st, 3rd, ... accepted transition
+    assert (row["tfm_checked"], row["tfm_feasible"]) == (n, math.ceil(n / 2))
+    assert row["tfm_reasons"] == ({"dynamics": n // 2} if n > 1 else {})
+
+
+def test_rejected_episode_by_hand(stuck):
+    cfg, row = stuck
+    assert (row["steps"], row["accepted"], row["success"]) == (7, 0, False)
+    assert row["reward"] == pytest.approx(7 * (cfg.reward_kinematic - 1.0))  # distance term stays -1
+    assert row["reasons"] == {"kinematic_end": 7}
+    assert (row["tfm_checked"], row["tfm_feasible"]) == (0, 0)
+
+
+def test_aggregate_by_hand(walk, stuck):
+    _, _, n, w = walk
+    _, s = stuck
+    agg = ev.aggregate([w, s])
+    total = n + 7
+    assert agg["episodes"] == 2 and agg["ASR"] == 0.5
+    assert agg["AER"] == pytest.approx((w["reward"] + s["reward"]) / 2)
+    assert agg["AES"] == pytest.approx((w["aes"] + s["aes"]) / 2)
+    assert agg["AES_success"] == pytest.approx(w["aes"])
+    assert agg["mean_steps"] == total / 2
+    assert agg["acceptance"] == pytest.approx(n / total)
+    assert agg["reasons"] == pytest.approx({"kinematic_end": 7 / total, "ok": n / total})
+    assert agg["ATR"] == pytest.approx(math.ceil(n / 2) / n)  # pooled over accepted transitions
+    assert agg["ATR_episode"] == (0.0 if n > 1 else 1.0)
+    # without a full check (TFM-evaluated policies) ATR is undefined
+    plain = [{**r, "tfm_checked": None, "tfm_feasible": None} for r in (w, s)]
+    assert ev.aggregate(plain)["ATR"] is None and ev.aggregate(plain)["ATR_episode"] is None
+    assert ev.aggregate([s])["AES_success"] is None
+
+
+KEYS = {"episodes", "AER", "AES", "AES_success", "ASR", "ATR", "mean_steps", "acceptance", "reasons"}
+
+
+def test_cli_writes_results(checkpoint, tmp_path, capsys):
+    out = tmp_path / "results.json"
+    argv = ["--checkpoint", checkpoint, "--env", "E1", "--piles", "400", "--episodes", "3", "--seed", "3",
+            "--feasibility", "kinematic", "--workers", "1", "--max-steps", "6", "--out", str(out)]
+    assert ev.main(argv) == 0
+    captured = capsys.readouterr()
+    agg = json.loads(captured.out.strip().splitlines()[-1])
+    data = json.loads(out.read_text())
+    assert KEYS <= set(agg) and data["aggregate"] == agg and agg["episodes"] == 3
+    assert [r["reset_seed"] for r in data["episodes"]] == [ev.episode_seed(3, i) for i in range(3)]
+    assert all(r["steps"] <= 6 and r["tfm_checked"] == r["accepted"] for r in data["episodes"])
+    assert agg["ATR"] is None or 0.0 <= agg["ATR"] <= 1.0
+    assert data["config"]["feasibility"] == "kinematic" and data["config"]["max_steps"] == 6
+    assert "3/3 episodes" in captured.err
+
+
+def test_pool_matches_in_process(checkpoint):
+    """One spawned worker (the pool path) gives the same episodes as the in-process loop."""
+    kw = dict(checkpoint=checkpoint, env="E4", piles=600, episodes=2, seed=5, feasibility="tfm", workers=1,
+              max_steps=5, progress=False)
+    pooled, local = ev.evaluate(**kw, pool=True), ev.evaluate(**kw, pool=False)
+
+    def strip(rows):
+        return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+    assert strip(pooled["episodes"]) == strip(local["episodes"])
+    assert pooled["aggregate"] == local["aggregate"] and pooled["aggregate"]["ATR"] is None
+
+
+def test_bad_input_exits_2(checkpoint, tmp_path, capsys):
+    out = str(tmp_path / "r.json")
+    assert ev.main(["--checkpoint", str(tmp_path / "missing.pt"), "--env", "E1", "--out", out]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+    (tmp_path / "junk.pt").write_text("not a checkpoint")
+    assert ev.main(["--checkpoint", str(tmp_path / "junk.pt"), "--env", "E1", "--out", out]) == 2
+    assert "not a readable PPO checkpoint" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        ev.main(["--checkpoint", checkpoint, "--env", "E9", "--out", out])
+    assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err
+
+
+def test_shipped_e1_policy_walks(checkpoint):
+    """What the README promises: the shipped E1 policy, deterministic, with the TFM, reaches most targets."""
+    agg = ev.evaluate(checkpoint, "E1", 600, episodes=6, seed=7, feasibility="tfm", workers=1, progress=False)
+    assert agg["aggregate"]["ASR"] >= 4 / 6, agg["aggregate"]
+
+
+def test_ship_keeps_the_policy(tmp_path):
+    """deploy.ship drops the optimizer state only: the slim checkpoint acts exactly like the run's."""
+    from deploy.ship import ship
+    from learner.ppo import PPOLearner
+
+    run = tmp_path / "run"
+    PPOLearner().save(run / "checkpoint.pt", extra={"counters": {"env_steps": 123, "wall": 4.5}})
+    (run / "config.json").write_text("{}")
+    info = ship(str(run), str(tmp_path / "shipped"))
+    assert info["env_steps"] == 123 and (tmp_path / "shipped" / "curves.png").is_file()
+    kw = dict(env="E1", piles=400, episodes=2, seed=2, feasibility="kinematic", workers=1, max_steps=8,
+              progress=False)
+    full = ev.evaluate(str(run / "checkpoint.pt"), **kw)["episodes"]
+    slim = ev.evaluate(str(tmp_path / "shipped" / "checkpoint.pt"), **kw)["episodes"]
+    assert [r["reward"] for r in full] == [r["reward"] for r in slim]
