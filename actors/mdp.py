@@ -124,7 +124,7 @@ class PileMDP:
         return State(episode, com, euler, feet, tripod=0)
 
     def _initial_pose(self, terrain: Terrain, start: np.ndarray):
-        """Stance feet on the candidates of rank 0 (see `candidates`); attitude parallel to their plane; None if invalid."""
+        """Stance feet on the rank-0 candidates (`candidates`); attitude parallel to their plane; None if invalid."""
         robot, legs = self.robot, TRIPODS[0]
         near = terrain.piles[terrain.nearest(start, 1)[0], 2]
         com = np.array([start[0], start[1], near - robot.box_center[0, 2]])

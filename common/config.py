@@ -200,8 +200,8 @@ class PolicyConfig:
     """Lower bound of σ (tensordict's default; ppo_mujoco uses 1e-8)."""
     init_selector_loc: float = -1.2
     """Initial pre-tanh mean of the 3 foothold selectors (bias of O2): tanh(-1.2) ≈ -0.83, i.e. rank 0 of the
-    n_p = 8 candidates of eq. (3) with rank 1 within reach of σ. 0 would start at the middle rank (the 5th
-    nearest pile), which is rarely inside the swing box."""
+    n_p = 5 candidates of eq. (3) (the pile deepest inside the swing box, EnvConfig.candidate_metric). 0 would
+    start at the middle rank, which is inside the box less often."""
     critic_shares_encoder: bool = False
     """False: the value network has its own encoder of the same design (separate weights). True: it runs the
     actor's GAT without gradient (saves the critic's GAT backward and parameters; the value loss then cannot

@@ -60,7 +60,8 @@ def checkpoint_for(root: str, env: str, mode: str) -> tuple[str | None, str, str
     return None, env, f"{env} {MODE_LABEL[mode]}: no checkpoint {path}"
 
 
-def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps: int) -> dict:
+def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps: int,
+             sample: bool = False) -> dict:
     cells, notes = [], []
     for env in (*ENVS, "E4"):
         for mode in MODES:
@@ -75,11 +76,13 @@ def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps
                     where = f"Np={piles}" if env != "E4" else "fixed course"
                     print(f"[table2] {env} {where} {MODE_LABEL[mode]}: {path}", file=sys.stderr, flush=True)
                     try:
-                        cell["ours"] = evaluate(path, env, piles, episodes, seed, mode, workers, max_steps)["aggregate"]
+                        cell["ours"] = evaluate(path, env, piles, episodes, seed, mode, workers, max_steps,
+                                                sample=sample)["aggregate"]
                     except (ValueError, FileNotFoundError) as exc:
                         notes.append(f"{env} {where} {MODE_LABEL[mode]}: evaluation failed: {exc}")
                 cells.append(cell)
-    config = {"checkpoints": os.path.abspath(root), "episodes": episodes, "seed": seed, "max_steps": max_steps}
+    config = {"checkpoints": root, "episodes": episodes, "seed": seed, "max_steps": max_steps,
+              "sample": sample}
     return {"config": config, "cells": cells, "notes": notes}
 
 
@@ -104,8 +107,9 @@ def markdown(result: dict) -> str:
     find = {(x["env"], x["piles"], x["trained"]): x for x in result["cells"]}
     cols = [(env, mode) for env in ENVS for mode in MODES]
     lines = [
-        f"# Table 2: ours (paper)\n\n{c['episodes']} episodes per cell, evaluation seed {c['seed']}, deterministic "
-        f"policy, {c['max_steps']}-step cap; checkpoints under `{c['checkpoints']}`. AES = steps / start–target "
+        f"# Table 2: ours (paper)\n\n{c['episodes']} episodes per cell, evaluation seed {c['seed']}, "
+        f"{'sampled actions (not the paper protocol)' if c.get('sample') else 'deterministic policy'}, "
+        f"{c['max_steps']}-step cap; checkpoints under `{c['checkpoints']}`. AES = steps / start–target "
         "distance (mm); ATR = share of accepted transitions the full TFM accepts (policies trained without it). "
         "— : no checkpoint; – : not applicable.\n",
         "| Np | Metric | " + " | ".join(f"{e} {MODE_LABEL[m]}" for e, m in cols) + " |",
@@ -138,10 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out-json", default="table2.json")
     ap.add_argument("--workers", type=int, default=None, help="evaluation processes (default: os.cpu_count())")
     ap.add_argument("--max-steps", type=int, default=300)
+    ap.add_argument("--sample", action="store_true", help="sampled instead of deterministic actions (deploy.evaluate)")
     a = ap.parse_args(argv)
     if a.episodes < 1:
         ap.error("--episodes must be at least 1")
-    result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, a.max_steps)
+    result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, a.max_steps, a.sample)
     md = markdown(result)
     for path, text in ((a.out_md, md), (a.out_json, json.dumps(result, indent=1))):
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
