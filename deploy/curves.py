@@ -87,7 +87,8 @@ def plot(runs: dict[str, dict], out: str, weight: float = 0.0) -> None:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 3))
-    axes[0].legend(fontsize=8)
+    if axes[0].get_legend_handles_labels()[0]:  # a run without scalars yet (deploy.ship of a fresh run) has none
+        axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)

@@ -55,8 +55,8 @@ def checkpoint():
 @pytest.fixture(scope="module")
 def walk():
     """(cfg, D, n, rows): the straight walk with an always-accept checker reaches the target area after
-    n = ceil((D - radius) / step) steps, D the start–target distance."""
-    cfg = EnvConfig(kind="E1", n_piles=400)
+    n = ceil((D - radius) / step) steps, D the start–target distance (full steps: no stance projection)."""
+    cfg = EnvConfig(kind="E1", n_piles=400, stance_projection=False)
     mdp = PileMDP(cfg)
     state = mdp.reset(ev.episode_seed(0, 0))
     d, step = state.episode.start_target_dist, cfg.max_dcom_xy
