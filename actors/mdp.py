@@ -25,7 +25,8 @@ BOUNDARY = "boundary"
 REASON_CODES: tuple[str, ...] = ("ok", BOUNDARY) + tuple(r.value for r in Reason if r is not Reason.OK)
 """Integer code of every step outcome, as written in the observation's "reason" entry."""
 MAX_RESETS = 1000
-STANCE_BISECTIONS = 10
+STANCE_BISECTIONS = 7
+"""Resolution of the stance projection: 1/128 of the move (0.3 mm of a 40 mm step)."""
 CANDIDATE_POOL = 32
 """Box-metric candidates are ranked among this many horizontally nearest piles (a box half-length, 91 mm, holds
 ~10 piles of a 600-pile field in each direction along it; 32 reach ~150 mm)."""
@@ -131,7 +132,7 @@ class PileMDP:
         euler = np.zeros(3)
         feet = np.zeros((6, 3))
         for _ in range(2):  # feet → attitude → feet again at the tilted pose
-            feet = terrain.piles[[self.candidates(terrain, leg, com, euler, 1)[0] for leg in range(6)]]
+            feet = terrain.piles[self.candidates(terrain, np.arange(6), com, euler, 1)[:, 0]]
             euler = plane_attitude(feet[legs])
             com = self._centre_stance(com, euler, feet[legs], legs)
         if np.any(np.abs(robot.box_coords(legs, feet[legs], com, euler)) > 1.0):
@@ -179,8 +180,7 @@ class PileMDP:
             return Proposal(None, com, euler, np.full(3, -1))
         n_p = self.cfg.n_candidates
         picks = np.empty(3, dtype=np.int64)
-        for j, leg in enumerate(state.swing_legs):
-            cand = self.candidates(terrain, leg, com, euler, n_p)
+        for j, cand in enumerate(self.candidates(terrain, state.swing_legs, com, euler, n_p)):
             k = min(int(np.floor(len(cand) * (a[5 + j] + 1.0) / 2.0)), len(cand) - 1)
             picks[j] = cand[k]
         request = TransitionRequest(
@@ -208,15 +208,24 @@ class PileMDP:
             lo, hi = (mid, hi) if inside(mid) else (lo, mid)
         return lo
 
-    def candidates(self, terrain: Terrain, leg: int, com, euler, n: int) -> np.ndarray:
-        """The n piles "nearest" to `leg`'s box centre at pose (com, euler), nearest first, by
-        EnvConfig.candidate_metric."""
-        centre = self.robot.box_center_world([leg], com, euler)[0]
-        if self.cfg.candidate_metric == "euclidean":
-            return terrain.nearest(centre, n)
-        pool = terrain.nearest(centre, max(n, CANDIDATE_POOL))
-        u = self.robot.box_coords(np.full(len(pool), leg), terrain.piles[pool], com, euler)
-        return pool[np.argsort(np.abs(u).max(axis=1), kind="stable")[:n]]
+    def candidates(self, terrain: Terrain, legs, com, euler, n: int) -> np.ndarray:
+        """The n piles "nearest" to each leg's box centre at pose (com, euler), nearest first, by
+        EnvConfig.candidate_metric: (len(legs), n) indices, or (n,) for one leg given as a scalar. All legs in one
+        vectorised pass (this runs 6 times per env step)."""
+        one = np.ndim(legs) == 0
+        legs = np.atleast_1d(legs)
+        centres = self.robot.box_center_world(legs, com, euler)
+        d = np.sum((terrain.piles[None, :, :2] - centres[:, None, :2]) ** 2, axis=-1)  # (L, P)
+        box = self.cfg.candidate_metric == "box"
+        k = min(max(n, CANDIDATE_POOL) if box else n, terrain.n)
+        idx = np.argpartition(d, k - 1, axis=1)[:, :k] if k < terrain.n else np.tile(np.arange(terrain.n), (len(legs), 1))
+        idx = np.take_along_axis(idx, np.lexsort((idx, np.take_along_axis(d, idx, axis=1))), axis=1)  # by distance
+        if box:
+            u = self.robot.box_coords(np.repeat(legs, k), terrain.piles[idx.ravel()], com, euler)
+            order = np.argsort(np.abs(u).max(axis=1).reshape(len(legs), k), axis=1, kind="stable")
+            idx = np.take_along_axis(idx, order, axis=1)
+        idx = idx[:, :n]
+        return idx[0] if one else idx
 
     def commit(self, state: State, proposal: Proposal, result: FeasibilityResult | None) -> StepResult:
         """Apply the verdict: feasible → s'_{t+1}, tripods swap; otherwise the state stays. Rewards eq. (4)–(5)."""
@@ -266,7 +275,7 @@ class PileMDP:
         half = 0.5 * (x1 - x0)
         centre = np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)])
         swing = state.swing_legs
-        local_idx = np.stack([self.candidates(terrain, leg, state.com, state.euler, c.n_local) for leg in swing])
+        local_idx = self.candidates(terrain, swing, state.com, state.euler, c.n_local)
         local_box = robot.box_coords(np.repeat(swing, c.n_local), terrain.piles[local_idx.ravel()], state.com, state.euler)
         stance = state.feet[state.stance_legs]
         com_n = np.array([(state.com[0] - centre[0]) / half, (state.com[1] - centre[1]) / half, state.com[2] / HEIGHT_SCALE])

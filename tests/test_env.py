@@ -6,7 +6,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from actors.env import PileEnv, make_env
-from actors.mdp import BOUNDARY, REASON_CODES, PileMDP, State
+from actors.mdp import BOUNDARY, REASON_CODES, STANCE_BISECTIONS, PileMDP, State
 from common.config import EnvConfig
 from common.robot import TRIPODS
 from common.terrain import Terrain
@@ -235,7 +235,7 @@ def test_box_metric_ranks_piles_inside_the_box_first(mdp):
 
 def test_stance_projection_shortens_the_move_to_the_box_edge(mdp):
     """A full diagonal move would take a stance foot out of its box: with the projection the body moves along
-    the same direction to the box edge (within 1/2^10 of the move), without it the whole way."""
+    the same direction to the box edge (within 1/2^STANCE_BISECTIONS of the move), without it the whole way."""
     s = hand_state(mdp)
     a = np.array([1.0, 1.0, 0.5, 0.0, 0.0, -1, -1, -1])
     full = a[:3] * [CFG.max_dcom_xy, CFG.max_dcom_xy, CFG.max_dcom_z]
@@ -246,7 +246,8 @@ def test_stance_projection_shortens_the_move_to_the_box_edge(mdp):
     np.testing.assert_allclose(d / np.linalg.norm(d), full / np.linalg.norm(full), atol=1e-12)
     legs = s.stance_legs
     u = np.abs(mdp.robot.box_coords(legs, s.feet[legs], p.com, p.euler)).max()
-    u_more = np.abs(mdp.robot.box_coords(legs, s.feet[legs], s.com + full * (t + 2.0**-9), p.euler)).max()
+    t_more = t + 2.0**-STANCE_BISECTIONS * 1.01
+    u_more = np.abs(mdp.robot.box_coords(legs, s.feet[legs], s.com + full * t_more, p.euler)).max()
     assert u <= 1.0 < u_more
     raw = PileMDP(EnvConfig(stance_projection=False)).propose(s, a)
     np.testing.assert_allclose(raw.com - s.com, full)
