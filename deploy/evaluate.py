@@ -35,7 +35,6 @@ one_thread()  # before numpy loads, here and in every spawned worker (they impor
 
 import argparse
 import json
-import math
 import multiprocessing
 import os
 import sys
@@ -49,6 +48,7 @@ from actors.episode import StepRecord
 from common.config import EnvConfig
 from common.terrain import KINDS
 from common.transition import FeasibilityResult, TransitionRequest
+from deploy.progress import fmt_eta
 
 FEASIBILITY = ("tfm", "kinematic")
 SEED_BASE = 10_000_000
@@ -182,13 +182,6 @@ def _worker_task(task: tuple[int, int]) -> dict:
     return run_episode(_WORKER, *task)
 
 
-def _fmt_eta(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    s = int(seconds)
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
-
-
 def validate(checkpoint: str, env: str, piles: int, episodes: int, feasibility: str, workers: int,
              max_steps: int) -> dict:
     """Raise ValueError / FileNotFoundError on bad input; returns the checkpoint's counters."""
@@ -239,7 +232,7 @@ def evaluate(checkpoint: str, env: str, piles: int = 600, episodes: int = 100, s
             rate = done / max(el, 1e-9)
             asr = sum(r["success"] for r in rows) / done
             print(f"[evaluate] {env}/{feasibility} {done}/{episodes} episodes | ASR {asr:.2f} | "
-                  f"{rate:.2f} ep/s | ETA {_fmt_eta((episodes - done) / rate)}", file=sys.stderr, flush=True)
+                  f"{rate:.2f} ep/s | ETA {fmt_eta((episodes - done) / rate)}", file=sys.stderr, flush=True)
 
     if pool if pool is not None else workers > 1:
         ctx = multiprocessing.get_context("spawn")

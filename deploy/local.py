@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import queue
 import re
@@ -33,6 +32,7 @@ import time
 from common import protocol as P
 from common.bus import free_endpoint, router
 from common.config import TrainConfig
+from deploy.progress import fmt_eta
 from deploy.procs import Child, stop_in_order
 
 STOP_TIMEOUT = {"actor": 20.0, "learner": 300.0, "worker": 20.0}
@@ -148,13 +148,6 @@ class Monitor:
     def worker_busy(self) -> float:
         fresh = [w for w in self.workers.values() if time.monotonic() - w["_t"] < 3.0]
         return sum(w.get("busy_fraction", 0.0) for w in fresh) / len(fresh) if fresh else float("nan")
-
-
-def fmt_eta(seconds: float) -> str:
-    if not math.isfinite(seconds) or seconds < 0:
-        return "?"
-    s = int(seconds)
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
 def progress_line(a, mon: Monitor, children: list[Child]) -> str:

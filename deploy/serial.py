@@ -21,7 +21,6 @@ learner_threads()  # before numpy and torch load (see common/threads.py)
 import argparse
 import functools
 import json
-import math
 import signal
 import sys
 import time
@@ -31,8 +30,8 @@ import torch
 
 from common.config import PolicyConfig, PPOConfig, TrainConfig, parse_overrides
 from learner.metrics import RunningEpisodes, batch_stats, episode_records, write_scalars
+from deploy.progress import fmt_eta
 from learner.ppo import PPOLearner, count_fields
-
 
 
 def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
@@ -98,13 +97,6 @@ def make_envs(cfg: TrainConfig, seed: int, parallel: bool = False):
     env = TransformedEnv(base, RewardSum())
     env.append_transform(StepCounter())
     return env
-
-
-def _fmt_eta(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    seconds = int(seconds)
-    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
 
 
 class _Interrupt:
@@ -218,7 +210,7 @@ def run(cfg: TrainConfig, args: argparse.Namespace | None = None) -> dict:
                         f"succ {episodes.success:.2f} rew {episodes.reward:.1f} len {episodes.length:.0f} "
                         f"(last {len(episodes.buf)} ep) | acc {stats.get('acceptance', float('nan')):.2f} | "
                         f"kl {ustats.get('kl_approx', 0):.4f} clip {ustats.get('clip_fraction', 0):.2f} | "
-                        f"ETA {_fmt_eta(eta)}",
+                        f"ETA {fmt_eta(eta)}",
                         flush=True,
                     )
                 if cfg.checkpoint_every and learner.updates % cfg.checkpoint_every == 0:
