@@ -13,11 +13,12 @@ after `max_attempts` failed dispatches the dispatcher gives up with a TIME_LIMIT
 "dispatcher: ..."). So every submitted request completes exactly once. A "busy" answer is not a failure: that worker just gets no new request
 for `busy_backoff` s, and the request goes to another worker or waits.
 
-Zenoh callbacks only enqueue events; all state changes and all sends happen in `submit` / `poll` on the caller's
-thread (call them from one thread). The reply callbacks of the gets run directly on Zenoh's thread
-(`direct=True`): a Python thread per get (Zenoh's default "indirect" callbacks) cost 0.5 ms of CPU per request,
-a third of it with direct ones. They only put a tuple on a queue, but they need the GIL, so a caller holding the
-GIL in long C calls delays Zenoh's receive thread; pass `direct=False` if that matters more than CPU.
+Zenoh callbacks only record events; all state changes and all sends happen in `submit` / `poll` on the caller's
+thread (call them from one thread). A get's replies are appended to a list of its own and handled when the get
+ends, so each get puts one event on the queue (one wake-up of the caller, not two). The callbacks of the gets
+run directly on Zenoh's thread (`direct=True`): a Python thread per get (Zenoh's default "indirect" callbacks)
+cost 0.5 ms of CPU per request, a third of it with direct ones. They need the GIL, so a caller holding the GIL
+in long C calls delays Zenoh's receive thread; pass `direct=False` if that matters more than CPU.
 
 An actor keeps many envs in flight with no threads of its own:
 
@@ -216,10 +217,11 @@ class Dispatcher:
         kind = ev[0]
         if kind == "alive":
             self._set_alive(ev[1], ev[2])
-        elif kind == "reply":
-            self._on_reply(*ev[1:])
         elif kind == "done":
-            self._on_done(*ev[1:])
+            _, entry, attempt, w, replies = ev
+            for reply in replies:
+                self._on_reply(entry, attempt, w, reply)
+            self._on_done(entry, attempt, w)
 
     def _set_alive(self, wid: str, alive: bool) -> None:
         w = self.workers.get(wid)
@@ -257,15 +259,14 @@ class Dispatcher:
         w.outstanding += 1
         w.sent += 1
         payload = P.encode(P.FeasibilityRequest.of(entry.rid, entry.request, attempt))
-        ev = self._events
-        on_reply = lambda reply: ev.put(("reply", entry, attempt, w, reply))  # noqa: E731
-        on_done = lambda: ev.put(("done", entry, attempt, w))  # noqa: E731
-        try:
-            self.bus.get(P.keys.worker(self.run, w.wid), Callback(on_reply, on_done, indirect=not self.direct),
+        ev, replies = self._events, []
+        on_done = lambda: ev.put(("done", entry, attempt, w, replies))  # noqa: E731
+        try:  # replies are kept with the get and handled when it ends: one event (and wake-up) per get
+            self.bus.get(P.keys.worker(self.run, w.wid), Callback(replies.append, on_done, indirect=not self.direct),
                          payload=payload, timeout=self.timeout, consolidation=ConsolidationMode.NONE)
         except Exception as e:  # session closing, or the key was refused: count it as a failed attempt
             entry.outcome[attempt] = f"send failed: {e}"
-            ev.put(("done", entry, attempt, w))
+            ev.put(("done", entry, attempt, w, replies))
 
     def _on_reply(self, entry: _Entry, attempt: int, w: WorkerState, reply) -> None:
         if reply.ok is not None:

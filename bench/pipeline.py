@@ -1,7 +1,8 @@
 """The whole training pipeline, measured in one run (`python -m bench.pipeline`, ~5 min with the defaults).
 
-1. The feasibility pool alone (bench.pool's replay of fixed requests, no learner competing): pool_w1_req_s,
-   pool_w2_req_s, each the median of --pool-rounds rounds that alternate 1 and 2 workers.
+1. The feasibility pool alone (bench.pool's replay of fixed requests from the router's own session, no learner
+   competing): pool_w1_req_s, pool_w2_req_s, each the median of --pool-rounds rounds that alternate 1 and 2
+   workers (ratio_pool_w2_w1 is the ratio of the two medians; pool_rounds_ratio each round's w2/w1).
 2. deploy.serial (one process: envs + in-process TFM + PPO) for --steps env steps: serial_steps_s.
 3. deploy.local with 1 and 2 workers (router in the launcher, learner, --actors actors) for the same steps and
    PPO settings: local_w1_steps_s, local_w2_steps_s; from the w2 run, busy_fraction_w2 (share of the workers'
@@ -82,10 +83,10 @@ def measure_pool(n_requests: int, concurrency: int, rounds: int) -> dict:
     requests = make_requests(n_requests)
     endpoint = free_endpoint()
     runs: dict[int, list[dict]] = {1: [], 2: []}
-    with router(endpoint):
+    with router(endpoint) as hub:
         for k in range(rounds):
             for m in (1, 2):
-                runs[m].append(r := pool_bench(endpoint, m, requests, concurrency))
+                runs[m].append(r := pool_bench(endpoint, m, requests, concurrency, hub=hub))
                 print(f"[pipeline] pool round {k + 1}/{rounds} w{m}: {r['req_s']:.1f} req/s "
                       f"(other load {r['other_load_cores']:.2f} cores)", flush=True)
     out = {m: sorted(rs, key=lambda r: r["req_s"])[len(rs) // 2] for m, rs in runs.items()}
@@ -152,6 +153,9 @@ def main(argv=None) -> int:
         "cores_w2": {k: round(v, 3) for k, v in w2["cores"].items()},
         "ratio_pool_w2_w1": round(pool[2]["req_s"] / pool[1]["req_s"], 3),
         "pool_rounds_req_s": {m: pool[m]["rounds_req_s"] for m in (1, 2)},
+        "pool_rounds_ratio": [round(b / a, 3) for a, b in zip(pool[1]["rounds_req_s"], pool[2]["rounds_req_s"])],
+        "pool_bench_cpu_ms_per_req": {m: round(pool[m]["bench_cpu_ms_per_req"], 3) for m in (1, 2)},
+        "pool_worker_cpu_ms_per_req": {m: round(pool[m]["worker_cpu_ms_per_req"], 3) for m in (1, 2)},
         "ratio_local_w2_w1": round(w2["steps_s"] / w1["steps_s"], 3),
         "ratio_local_w2_serial": round(w2["steps_s"] / serial["steps_s"], 3),
         "ratio_local_w1_serial": round(w1["steps_s"] / serial["steps_s"], 3),

@@ -5,9 +5,14 @@
 Starts a router in this process and M `python -m feasibility_workers.worker` subprocesses, replays one fixed
 set of realistic requests (feet at their box centres on flat ground, target CoM perturbed by about a
 centimetre) through the `Dispatcher` with `--concurrency` requests outstanding, and reports requests per second
-for each M and the ratio to M = 1. The last line is JSON. The bench process itself (router + dispatcher) also
-needs CPU: on a 2-core machine two workers plus the bench share the cores. Other programs loading the machine
-show up in `other_load_cores`; `--repeat R` keeps the fastest of R replays per pool size.
+for each M and the ratio to M = 1. The last line is JSON.
+
+The load generator is the router: its `Dispatcher` runs on the router's own session, so a request crosses one
+link each way (generator → worker), as cheap as Zenoh gets. `--via-router` instead gives the generator a client
+session of its own, so every request takes two links each way through the router, like an actor's in
+`deploy.local`; the difference is the router hop's CPU. The bench process needs CPU either way: on a 2-core
+machine two workers plus the bench share the cores (`bench_cpu_ms_per_req`). Other programs loading the
+machine show up in `other_load_cores`; `--repeat R` keeps the fastest of R replays per pool size.
 """
 
 from __future__ import annotations
@@ -19,10 +24,11 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import nullcontext
 
 import numpy as np
 
-from common.bus import free_endpoint, open_session, router
+from common.bus import Bus, free_endpoint, open_session, router
 from common.config import RobotConfig
 from common.robot import TRIPODS, Hexapod
 from common.transition import TransitionRequest
@@ -101,14 +107,15 @@ def replay(dispatcher, requests: list[TransitionRequest], concurrency: int) -> t
     return time.perf_counter() - t0, reasons
 
 
-def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1) -> dict:
-    """Start m workers, replay `requests` `repeat` times, keep the fastest replay (others may load the CPU)."""
+def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1, hub: Bus | None = None) -> dict:
+    """Start m workers, replay `requests` `repeat` times, keep the fastest replay (others may load the CPU).
+    hub: the router's session (listening on `endpoint`) to dispatch from; None: a client session of its own."""
     from actors.dispatcher import Dispatcher
 
-    run = f"bench{m}_{os.getpid()}"
+    run = f"bench{m}_{os.getpid()}_{time.monotonic_ns()}"
     procs = [spawn_worker(endpoint, run, f"w{i}") for i in range(m)]
     try:
-        with open_session(endpoint) as bus, Dispatcher(bus, run) as d:
+        with (open_session(endpoint) if hub is None else nullcontext(hub)) as bus, Dispatcher(bus, run) as d:
             if not d.wait_for_workers(m, timeout=60):
                 raise RuntimeError(f"only {d.live_workers()} of {m} workers came up")
             replay(d, requests[: 8 * m], concurrency)  # warm-up: first solves, connections
@@ -161,8 +168,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale", type=float, default=0.012, help="CoM perturbation (m), see make_requests")
     ap.add_argument("--repeat", type=int, default=1, help="replays per pool size; the fastest is reported")
     ap.add_argument("--serial", action="store_true", help="also measure the in-process TFM rate")
+    ap.add_argument("--via-router", action="store_true",
+                    help="dispatch from a client session of the router (two links each way, like deploy.local)")
     ap.add_argument("--router-process", action="store_true",
-                    help="run the router as a subprocess (python -m common.bus) instead of in this process")
+                    help="run the router as a subprocess (python -m common.bus); implies --via-router")
     args = ap.parse_args(argv)
     requests = make_requests(args.requests, scale=args.scale)
     endpoint = free_endpoint()
@@ -170,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     hub = _router_process(endpoint) if args.router_process else router(endpoint)
     try:
         for m in args.workers:
-            rows[m] = bench(endpoint, m, requests, args.concurrency, args.repeat)
+            own = None if args.router_process or args.via_router else hub
+            rows[m] = bench(endpoint, m, requests, args.concurrency, args.repeat, hub=own)
             print(f"{m} worker(s): {rows[m]['req_s']:.1f} req/s  {rows[m]}", flush=True)
     finally:
         if args.router_process:
@@ -181,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"req_s": {m: round(r["req_s"], 1) for m, r in rows.items()},
                "ratio": {m: round(r["req_s"] / base, 3) for m, r in rows.items()},
                "requests": args.requests, "concurrency": args.concurrency,
-               "reasons": rows[max(rows)]["reasons"],
+               "reasons": rows[max(rows)]["reasons"], "via_router": bool(args.via_router or args.router_process),
                "bench_cpu_ms_per_req": {m: round(r["bench_cpu_ms_per_req"], 3) for m, r in rows.items()},
                "worker_cpu_ms_per_req": {m: round(r["worker_cpu_ms_per_req"], 3) for m, r in rows.items()},
                "other_load_cores": {m: round(r["other_load_cores"], 2) for m, r in rows.items()},

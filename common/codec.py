@@ -40,13 +40,29 @@ def _torch():
     return torch
 
 
+_LITTLE = np.little_endian
+_ENC_HEADS: dict = {}
+"""(dtype, shape) → encoded leaf header (`_HDR` length + msgpack [dtype name, shape]); messages repeat a few."""
+_DEC_HEADS: dict = {}
+"""Leaf header bytes → (dtype, shape, body bytes), the validated inverse of `_ENC_HEADS`."""
+_HEADS_MAX = 4096
+"""Entries kept per cache: more distinct (dtype, shape) pairs than this are encoded/decoded uncached."""
+
+
 def _array_leaf(a: np.ndarray) -> msgpack.ExtType:
-    name = a.dtype.name
-    if name not in _DTYPES:
-        raise ProtocolError(f"dtype {a.dtype} cannot be encoded (allowed: {sorted(_DTYPES)})")
-    a = np.asarray(a).astype(a.dtype.newbyteorder("<"), order="C", copy=False)  # keeps 0-d shape
-    head = msgpack.packb([name, list(a.shape)])
-    return msgpack.ExtType(ND_EXT, _HDR.pack(len(head)) + head + a.tobytes())
+    key = (a.dtype, a.shape)
+    head = _ENC_HEADS.get(key)
+    if head is None:
+        name = a.dtype.name
+        if name not in _DTYPES:
+            raise ProtocolError(f"dtype {a.dtype} cannot be encoded (allowed: {sorted(_DTYPES)})")
+        packed = msgpack.packb([name, list(a.shape)])
+        head = _HDR.pack(len(packed)) + packed
+        if len(_ENC_HEADS) < _HEADS_MAX:
+            _ENC_HEADS[key] = head
+    if not (a.flags.c_contiguous and (a.dtype.byteorder == "<" or (a.dtype.byteorder in "=|" and _LITTLE))):
+        a = np.ascontiguousarray(a).astype(a.dtype.newbyteorder("<"), copy=False)  # keeps 0-d shape
+    return msgpack.ExtType(ND_EXT, head + a.tobytes())
 
 
 def _default(obj: Any):
@@ -72,23 +88,35 @@ def packb(obj: Any) -> bytes:
         raise ProtocolError(f"cannot encode: {e}") from e
 
 
-def _decode_leaf(data: bytes) -> np.ndarray:
+def _leaf_header(data: bytes) -> tuple[np.dtype, tuple, int, int]:
+    """(dtype, shape, header length, body length) of an array leaf, validated."""
     if len(data) < _HDR.size:
         raise ProtocolError("array leaf shorter than its header")
     (n,) = _HDR.unpack_from(data)
+    end = _HDR.size + n
+    hit = _DEC_HEADS.get(data[:end])
+    if hit is not None:
+        return hit[0], hit[1], end, hit[2]
     try:
-        name, shape = msgpack.unpackb(data[_HDR.size : _HDR.size + n], use_list=True)
+        name, shape = msgpack.unpackb(data[_HDR.size:end], use_list=True)
     except Exception as e:
         raise ProtocolError(f"array leaf header is not msgpack: {e}") from e
-    if name not in _DTYPES or not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+    if name not in _DTYPES or not isinstance(shape, list) or not all(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
         raise ProtocolError(f"bad array leaf header {name!r} {shape!r}")
-    dtype = np.dtype(name).newbyteorder("<")
-    body = memoryview(data)[_HDR.size + n :]
-    count = int(np.prod(shape, dtype=np.int64))
-    if len(body) != count * dtype.itemsize:
-        raise ProtocolError(f"array leaf {name}{tuple(shape)} needs {count * dtype.itemsize} bytes, has {len(body)}")
-    out = np.frombuffer(body, dtype=dtype).reshape(tuple(shape)).astype(dtype.newbyteorder("="), copy=True)
-    return out
+    dtype, shape = np.dtype(name).newbyteorder("<"), tuple(shape)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if len(_DEC_HEADS) < _HEADS_MAX:
+        _DEC_HEADS[bytes(data[:end])] = (dtype, shape, nbytes)
+    return dtype, shape, end, nbytes
+
+
+def _decode_leaf(data: bytes) -> np.ndarray:
+    dtype, shape, start, nbytes = _leaf_header(data)
+    if len(data) - start != nbytes:
+        raise ProtocolError(f"array leaf {dtype.name}{shape} needs {nbytes} bytes, has {len(data) - start}")
+    out = np.frombuffer(data, dtype=dtype, offset=start).reshape(shape)
+    return out.astype(dtype.newbyteorder("="), copy=True)
 
 
 def _ext_hook(code: int, data: bytes):

@@ -91,8 +91,13 @@ class TFMConfig:
     """Ipopt iteration cap in fast mode; a solve that needs more is classified infeasible."""
     tol: float = 1e-6
     """Ipopt tolerance in fast mode."""
-    max_wall_time: float = 0.25
-    """Wall-clock cap of one fast solve (s); hitting it gives reason "time_limit" (infeasible)."""
+    max_cpu_time: float = 0.25
+    """CPU-time cap of one fast solve (s, Ipopt's max_cpu_time: CPU seconds of the solving process); hitting it
+    gives reason "time_limit" (infeasible). CPU time, so that a verdict does not depend on how loaded the
+    machine is; a typical fast solve takes ~10 ms."""
+    max_wall_time: float = 2.0
+    """Wall-clock cap of one fast solve (s), a guard against a solve that stalls without using CPU; below the
+    feasibility get's timeout (BusConfig.request_timeout)."""
     check_tol: float = 1e-5
     """Independent check: the returned point must violate no constraint by more than this (scaled units)."""
     reference_max_iter: int = 3000
@@ -297,7 +302,7 @@ class BusConfig:
     endpoint: str = "tcp/127.0.0.1:7447"
     """The router's endpoint: routers listen on it, every other process connects to it as a client."""
     request_timeout: float = 5.0
-    """Timeout of one feasibility `get` (s). A solve is capped at TFMConfig.max_wall_time (0.25 s) and a worker
+    """Timeout of one feasibility `get` (s). A solve is capped at TFMConfig.max_cpu_time (0.25 s) and a worker
     queues at most max_in_flight_per_worker requests per dispatcher, so 5 s means a hung worker, not a slow one;
     the request is then re-sent to another worker."""
     max_in_flight_per_worker: int = 2

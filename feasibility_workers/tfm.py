@@ -214,13 +214,13 @@ class TFM:
     A solve that fails to converge within max_iter is therefore "infeasible": the fast mode is allowed to be
     conservative, never optimistic.
 
-    mode "fast": the training settings (max_iter, tol, max_wall_time from TFMConfig). mode "reference": a tight
-    solve (reference_tol, reference_max_iter, no practical time cap) used only to validate the fast mode. Its
-    rule differs in one point: "Solved_To_Acceptable_Level" also counts for (b). At reference_tol = 1e-10 MUMPS
-    sometimes cannot reach the tolerance and Ipopt stops after 15 iterations at the acceptable level (KKT error
-    ≤ 1e-6) on a point that (c) certifies as feasible; treating that as infeasible made the reference, not the
-    fast mode, wrong (seen once in 200 boundary cases). Feasibility is what (c) certifies; optimality is not
-    asked for.
+    mode "fast": the training settings (max_iter, tol, max_cpu_time, max_wall_time from TFMConfig). mode
+    "reference": a tight solve (reference_tol, reference_max_iter, no practical time cap) used only to validate
+    the fast mode. Its rule differs in one point: "Solved_To_Acceptable_Level" also counts for (b). At
+    reference_tol = 1e-10 MUMPS sometimes cannot reach the tolerance and Ipopt stops after 15 iterations at the
+    acceptable level (KKT error ≤ 1e-6) on a point that (c) certifies as feasible; treating that as infeasible
+    made the reference, not the fast mode, wrong (seen once in 200 boundary cases). Feasibility is what (c)
+    certifies; optimality is not asked for.
     """
 
     def __init__(self, robot_cfg: RobotConfig | None = None, tfm_cfg: TFMConfig | None = None, mode: str = "fast",
@@ -284,8 +284,10 @@ class TFM:
         c = self.cfg
         base = {"print_level": 0, "sb": "yes", "linear_solver": "mumps", "mu_strategy": "monotone"}
         if self.mode == "fast":
-            return base | {"max_iter": c.max_iter, "tol": c.tol, "max_wall_time": c.max_wall_time}
-        return base | {"max_iter": c.reference_max_iter, "tol": c.reference_tol, "max_wall_time": 1e6}
+            return base | {"max_iter": c.max_iter, "tol": c.tol, "max_cpu_time": c.max_cpu_time,
+                           "max_wall_time": c.max_wall_time}
+        return base | {"max_iter": c.reference_max_iter, "tol": c.reference_tol, "max_wall_time": 1e6,
+                       "max_cpu_time": 1e6}
 
     def _rhs_sx(self, x, u, feet):
         """ẋ = F(x, u): eqs. (8)–(10) with body-frame ω; the torque is Σ (p_i − r) × f_i = Σ f_i × (r − p_i)."""

@@ -60,6 +60,23 @@ def test_codec_torch_tensors():
     as_t["w"].add_(1.0)  # writable, no warning about non-writable buffers
 
 
+def test_codec_repeated_headers_still_checked(monkeypatch):
+    """Leaf headers are cached on both sides (messages repeat a few shapes); a cached header must still be checked
+    against its body, and shapes past the cache's size must still round-trip."""
+    import common.codec as codec
+
+    good = packb({"a": np.arange(3.0)})
+    unpackb(good)  # header now cached
+    leaf = msgpack.ExtType(1, _leaf_header("float64", [3]) + b"\x00" * 16)
+    with pytest.raises(ProtocolError, match="needs 24 bytes, has 16"):
+        unpackb(msgpack.packb({"a": leaf}))
+    monkeypatch.setattr(codec, "_HEADS_MAX", 0)  # caches full: every header encoded and parsed afresh
+    for n in range(1, 5):
+        x = np.arange(n, dtype=np.int32).reshape(1, n)
+        np.testing.assert_array_equal(unpackb(packb(x)), x)
+    assert unpackb(good)["a"].tolist() == [0.0, 1.0, 2.0]
+
+
 def _leaf_header(dtype: str, shape: list) -> bytes:
     head = msgpack.packb([dtype, shape])
     return struct.pack("<H", len(head)) + head

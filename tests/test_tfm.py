@@ -224,8 +224,9 @@ def test_com_outside_the_support_triangle_at_rest_is_dynamics(fast, reference, r
         assert tfm.check(arrive).reason is Reason.DYNAMICS
 
 
-def test_time_limit_is_its_own_reason(robot):
-    tiny = TFM(tfm_cfg=TFMConfig(max_wall_time=1e-5))
+@pytest.mark.parametrize("cap", [{"max_cpu_time": 1e-5}, {"max_wall_time": 1e-5}])
+def test_time_limit_is_its_own_reason(robot, cap):
+    tiny = TFM(tfm_cfg=TFMConfig(**cap))
     res = tiny.check(forward_move(robot, 0.01, 0.5))
     assert (res.feasible, res.reason) == (False, Reason.TIME_LIMIT)
 
