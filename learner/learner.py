@@ -13,8 +13,9 @@
   (`actors.actor.unpack_segments`) and given to `PPOLearner.update`.
 - TensorBoard under <logdir>/<name>/: every scalar of deploy.serial (same tags), plus perf/env_steps_s (actors'
   collection rate), perf/feasibility_requests_s, pool/solve_p50_s, pool/solve_p95_s, pool/workers_alive,
-  pool/busy_fraction, pool/in_flight (from worker and actor metrics), rollout/policy_lag_{min,mean,max},
-  rollout/{received_frames,dropped_lag,duplicates,gaps}. Checkpoints (atomic) every --checkpoint-every updates and at
+  pool/busy_fraction, pool/in_flight (from worker and actor metrics), pool/{retries,timeouts,busy,vanished,
+  gave_up} (the actors' dispatcher totals; a gave_up request is a time_limit step no worker answered),
+  rollout/policy_lag_{min,mean,max}, rollout/{received_frames,dropped_lag,duplicates,gaps}. Checkpoints (atomic) every --checkpoint-every updates and at
   exit; --resume continues from <logdir>/<name>/checkpoint.pt.
 - Metrics (`keys.metrics(run, "learner", "learner")`, ~1 s) and Status ("ready", "done", "stopped") for the
   launcher. After --total-steps env steps have been trained on: final checkpoint, status "done", exit 0.
@@ -49,6 +50,10 @@ LEARNER_ID = "learner"
 
 
 # ----- rollouts in ------------------------------------------------------------------------------------------------
+
+DISPATCH_COUNTERS = ("retries", "timeouts", "busy", "vanished", "gave_up")
+"""Dispatcher counters (actors' `Dispatcher.stats()`) logged as pool/<name>."""
+
 class Inbox:
     """Raw rollout payloads from a Zenoh callback into a FIFO; `drain` decodes and deduplicates them.
 
@@ -200,6 +205,8 @@ class Telemetry:
         if actors:
             out["perf/env_steps_s"] = sum(a.get("env_steps_s", 0.0) for a in actors)
             out["pool/in_flight"] = sum(a.get("dispatcher_in_flight", 0.0) for a in actors)
+            for k in DISPATCH_COUNTERS:  # totals since the actors started
+                out[f"pool/{k}"] = float(sum(a.get(f"dispatcher_{k}", 0) for a in actors))
             if "perf/feasibility_requests_s" not in out:  # kinematic runs: the actors' own checks
                 out["perf/feasibility_requests_s"] = sum(a.get("feasibility_requests_s", 0.0) for a in actors)
         self._win, self._p50, self._p95 = defaultdict(float), [], []

@@ -28,7 +28,7 @@ LEARNER_TAGS = {"loss/policy", "loss/value", "train/acceptance", "train/episode_
                 "ppo/kl_approx", "perf/learner_samples_s", "perf/env_steps_s", "rollout/policy_lag_mean",
                 "rollout/policy_lag_max"}
 POOL_TAGS = {"pool/workers_alive", "pool/busy_fraction", "perf/feasibility_requests_s", "pool/solve_p50_s",
-             "pool/solve_p95_s", "pool/in_flight"}
+             "pool/solve_p95_s", "pool/in_flight", "pool/retries", "pool/gave_up"}
 
 
 class Launcher:
