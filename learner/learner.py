@@ -369,6 +369,7 @@ class LearnerProcess:
         from learner.metrics import batch_stats, episode_records
         from learner.ppo import count_fields
 
+        pool = self.tele.snapshot()  # before the update: actor reports older than 3 s count as gone
         batch = unpack_segments(segs)
         lag = (self.learner.version - batch["policy_version"]).float()
         bstats = batch_stats(batch)
@@ -379,7 +380,7 @@ class LearnerProcess:
         self.counters["env_steps"] = step = int(self.counters["env_steps"]) + batch.numel()
         self.counters["episodes"] = int(self.counters["episodes"]) + int(bstats["episodes"])
         stats = {**bstats, **ustats, "fields": float(count_fields(batch))}
-        extra = {**self.tele.snapshot(), "rollout/policy_lag_min": lag.min().item(),
+        extra = {**pool, "rollout/policy_lag_min": lag.min().item(),
                  "rollout/policy_lag_mean": lag.mean().item(), "rollout/policy_lag_max": lag.max().item(),
                  "rollout/received_frames": self.inbox.frames, "rollout/dropped_lag": self.buffer.dropped_frames,
                  "rollout/duplicates": self.inbox.duplicates, "rollout/gaps": self.inbox.gaps,

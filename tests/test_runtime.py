@@ -286,3 +286,33 @@ def _wait_weights(follower, version, timeout=90.0):
             return w
         time.sleep(0.05)
     raise AssertionError(f"no weights v{version} in {timeout} s")
+
+
+def test_actor_reports_reach_tensorboard_across_a_slow_update(zenoh_hub, run_name, tfm, tmp_path, monkeypatch):
+    """An update's pool and actor scalars come from the reports received before it: an update longer than the
+    3 s freshness window must not make the actors look gone (it did: long runs had no perf/env_steps_s)."""
+    from learner.learner import LearnerProcess, parse_args
+    from learner.metrics import read_scalars
+
+    segs = []
+    run_until(make_local_actor(tfm, "a0", segs.append, n_envs=1, segment=8), 2)
+    cfg, a = parse_args(["--endpoint", zenoh_hub, "--run", run_name, "--feasibility", "kinematic", "--total-steps",
+                         "16", "--frames-per-batch", "16", "--epochs", "1", "--mini-batch", "16", "--threads", "1",
+                         "--logdir", str(tmp_path), "--name", "L"])
+    with open_session(zenoh_hub) as bus:
+        lp = LearnerProcess(cfg, a, bus)
+        update = lp.learner.update
+
+        def slow_update(batch):
+            time.sleep(3.5)
+            return update(batch)
+
+        monkeypatch.setattr(lp.learner, "update", slow_update)
+        report = {"env_steps_s": 12.5, "dispatcher_in_flight": 3, "dispatcher_retries": 2, "dispatcher_gave_up": 1}
+        lp.tele.fifo.put(("m", P.encode(P.Metrics("actor", "a0", time.time(), report))))
+        lp.tele.drain()
+        lp.train(segs)
+        lp.writer.close()
+    tags = read_scalars(tmp_path / "L")
+    got = {t: tags[t][0].value for t in ("perf/env_steps_s", "pool/in_flight", "pool/retries", "pool/gave_up")}
+    assert got == {"perf/env_steps_s": 12.5, "pool/in_flight": 3.0, "pool/retries": 2.0, "pool/gave_up": 1.0}
