@@ -1,7 +1,7 @@
 """The whole training pipeline, measured in one run (`python -m bench.pipeline`, ~5 min with the defaults).
 
-1. The feasibility pool alone (bench.pool's replay of fixed requests from the router's own session, no learner
-   competing): pool_w1_req_s, pool_w2_req_s, each the median of --pool-rounds rounds that alternate 1 and 2
+1. The feasibility pool alone (bench.pool's replay of MDP-recorded requests from the router's own session, no
+   learner competing): pool_w1_req_s, pool_w2_req_s, each the median of --pool-rounds rounds that alternate 1 and 2
    workers (ratio_pool_w2_w1 is the ratio of the two medians; pool_rounds_ratio each round's w2/w1).
 2. deploy.serial (one process: envs + in-process TFM + PPO) for --steps env steps: serial_steps_s.
 3. deploy.local with 1 and 2 workers (router in the launcher, learner, --actors actors) for the same steps and
@@ -30,7 +30,7 @@ import sys
 import tempfile
 import time
 
-from bench.pool import _machine_busy, bench as pool_bench, make_requests
+from bench.pool import _machine_busy, bench as pool_bench, record_requests
 from common.bus import free_endpoint, router
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -80,7 +80,7 @@ def _event_rate(run_dir: str, tag: str = "loss/policy") -> float:
 def measure_pool(n_requests: int, concurrency: int, rounds: int) -> dict:
     """The pool alone, 1 and 2 workers alternately for `rounds` rounds (this machine is shared and noisy); each
     pool size's median round is reported, all rounds are kept."""
-    requests = make_requests(n_requests)
+    requests = record_requests(n_requests)
     endpoint = free_endpoint()
     runs: dict[int, list[dict]] = {1: [], 2: []}
     with router(endpoint) as hub:

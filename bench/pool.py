@@ -3,9 +3,11 @@
     python -m bench.pool --workers 1 2 --requests 400
 
 Starts a router in this process and M `python -m feasibility_workers.worker` subprocesses, replays one fixed
-set of realistic requests (feet at their box centres on flat ground, target CoM perturbed by about a
-centimetre) through the `Dispatcher` with `--concurrency` requests outstanding, and reports requests per second
-for each M and the ratio to M = 1. The last line is JSON.
+set of recorded requests through the `Dispatcher` with `--concurrency` requests outstanding, and reports
+requests per second for each M and the ratio to M = 1. The last line is JSON. The requests are recorded at the
+start from the pile MDP (`record_requests`: what actors send, proposals on E1–E3 that pass the endpoint check;
+~13 ms per solve); `--synthetic` replays `make_requests` instead (feet at their box centres on flat ground,
+~10.5 ms).
 
 The load generator is the router: its `Dispatcher` runs on the router's own session, so a request crosses one
 link each way (generator → worker), as cheap as Zenoh gets. `--via-router` instead gives the generator a client
@@ -53,6 +55,34 @@ def make_requests(n: int, seed: int = 0, scale: float = 0.012, com=(0.6, 0.6, 0.
         stance[:, 2] = swing[:, 2] = 0.0
         out.append(TransitionRequest(com0.copy(), eu.copy(), com1, eu.copy(), stance, swing, c,
                                      RobotConfig().step_duration))
+    return out
+
+
+def record_requests(n: int, seed: int = 0, kinds=("E1", "E2", "E3")) -> list[TransitionRequest]:
+    """n transitions that the pile MDP proposes and that pass the endpoint (kinematic) check, i.e. what actors
+    send to the pool, split over `kinds` (600 piles). The walk is bench.tfm's (seeded random actions: log-uniform
+    motion amplitude ≥ 0.03, in-box footholds with probability 0.5); a step that passes is committed as feasible
+    (the NLP has rejected none such in training) so the requests come from states all along episodes."""
+    from actors.mdp import PileMDP
+    from bench.tfm import draw_action
+    from common.config import EnvConfig
+    from feasibility_workers.tfm import TFM
+
+    out: list[TransitionRequest] = []
+    for j, kind in enumerate(kinds):
+        mdp = PileMDP(EnvConfig(kind=kind, n_piles=600))
+        check = TFM(mdp.cfg.robot, mdp.cfg.tfm).kinematic_check
+        rng = np.random.default_rng([seed, j])
+        state = mdp.reset(int(rng.integers(2**31)))
+        while len(out) < n * (j + 1) // len(kinds):
+            prop = mdp.propose(state, draw_action(rng, mdp, state, 0.03, 0.5))
+            res = check(prop.request) if prop.request is not None else None
+            if res is not None and res.feasible:
+                out.append(prop.request)
+            step = mdp.commit(state, prop, res)
+            state = step.state
+            if step.terminated or step.truncated:
+                state = mdp.reset(int(rng.integers(2**31)))
     return out
 
 
@@ -165,7 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="pool sizes to measure")
     ap.add_argument("--requests", type=int, default=400, help="requests per measurement")
     ap.add_argument("--concurrency", type=int, default=16, help="requests outstanding (like envs in flight)")
-    ap.add_argument("--scale", type=float, default=0.012, help="CoM perturbation (m), see make_requests")
+    ap.add_argument("--synthetic", action="store_true", help="replay make_requests, not MDP-recorded requests")
+    ap.add_argument("--scale", type=float, default=0.012, help="CoM perturbation (m) of --synthetic requests")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the recorded (or synthetic) requests")
     ap.add_argument("--repeat", type=int, default=1, help="replays per pool size; the fastest is reported")
     ap.add_argument("--serial", action="store_true", help="also measure the in-process TFM rate")
     ap.add_argument("--via-router", action="store_true",
@@ -173,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--router-process", action="store_true",
                     help="run the router as a subprocess (python -m common.bus); implies --via-router")
     args = ap.parse_args(argv)
-    requests = make_requests(args.requests, scale=args.scale)
+    requests = (make_requests(args.requests, seed=args.seed, scale=args.scale) if args.synthetic
+                else record_requests(args.requests, seed=args.seed))
     endpoint = free_endpoint()
     rows = {}
     hub = _router_process(endpoint) if args.router_process else router(endpoint)
@@ -192,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
                "ratio": {m: round(r["req_s"] / base, 3) for m, r in rows.items()},
                "requests": args.requests, "concurrency": args.concurrency,
                "reasons": rows[max(rows)]["reasons"], "via_router": bool(args.via_router or args.router_process),
+               "requests_source": "synthetic" if args.synthetic else "recorded",
                "bench_cpu_ms_per_req": {m: round(r["bench_cpu_ms_per_req"], 3) for m, r in rows.items()},
                "worker_cpu_ms_per_req": {m: round(r["worker_cpu_ms_per_req"], 3) for m, r in rows.items()},
                "other_load_cores": {m: round(r["other_load_cores"], 2) for m, r in rows.items()},

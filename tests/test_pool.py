@@ -294,3 +294,14 @@ def test_bus_closes_callback_entities_so_the_interpreter_exits(zenoh_hub, tmp_pa
     out = subprocess.run([sys.executable, str(script)], cwd=ROOT, capture_output=True, text=True, timeout=30,
                          env={"PYTHONPATH": ROOT, "PATH": "/usr/bin:/bin"})
     assert out.returncode == 0 and "closed" in out.stdout, out.stderr
+
+
+def test_recorded_requests_are_what_actors_send(tfm):
+    """bench.pool replays MDP proposals that pass the endpoint check, over all three terrains, reproducibly."""
+    from bench.pool import record_requests
+
+    reqs = record_requests(12, seed=3)
+    assert len(reqs) == 12 and all(tfm.kinematic_check(r).feasible for r in reqs)
+    assert len({round(float(r.stance_feet[:, 2].std()), 6) for r in reqs[4:8]}) > 1, "E2 piles have heights"
+    again = record_requests(12, seed=3)
+    assert all((a.com1 == b.com1).all() and (a.swing_feet == b.swing_feet).all() for a, b in zip(reqs, again))
