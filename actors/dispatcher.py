@@ -10,8 +10,8 @@ with 0 replies), timed out (Zenoh's "Timeout" error reply), or answered "busy"/"
 request id is delivered exactly once; any later reply for it is counted in `duplicates` and dropped. A
 "malformed" answer is final (resending the same bytes cannot help) and is delivered as an INVALID_INPUT result;
 after `max_attempts` failed dispatches the dispatcher gives up with a TIME_LIMIT result (message
-"dispatcher: ..."). So every submitted request completes exactly once. A "busy" answer is not a failure: that worker just gets no new request
-for `busy_backoff` s, and the request goes to another worker or waits.
+"dispatcher: ..."). So every submitted request completes exactly once. A "busy" answer is not a failure: that
+worker just gets no new request for `busy_backoff` s, and the request goes to another worker or waits.
 
 Zenoh callbacks only record events; all state changes and all sends happen in `submit` / `poll` on the caller's
 thread (call them from one thread). A get's replies are appended to a list of its own and handled when the get

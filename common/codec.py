@@ -61,7 +61,7 @@ def _array_leaf(a: np.ndarray) -> msgpack.ExtType:
         if len(_ENC_HEADS) < _HEADS_MAX:
             _ENC_HEADS[key] = head
     if not (a.flags.c_contiguous and (a.dtype.byteorder == "<" or (a.dtype.byteorder in "=|" and _LITTLE))):
-        a = np.ascontiguousarray(a).astype(a.dtype.newbyteorder("<"), copy=False)  # keeps 0-d shape
+        a = a.astype(a.dtype.newbyteorder("<"), order="C", copy=False)  # keeps 0-d shape
     return msgpack.ExtType(ND_EXT, head + a.tobytes())
 
 

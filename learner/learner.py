@@ -15,8 +15,8 @@
   collection rate), perf/feasibility_requests_s, pool/solve_p50_s, pool/solve_p95_s, pool/workers_alive,
   pool/busy_fraction, pool/in_flight (from worker and actor metrics), pool/{retries,timeouts,busy,vanished,
   gave_up} (the actors' dispatcher totals; a gave_up request is a time_limit step no worker answered),
-  rollout/policy_lag_{min,mean,max}, rollout/{received_frames,dropped_lag,duplicates,gaps}. Checkpoints (atomic) every --checkpoint-every updates and at
-  exit; --resume continues from <logdir>/<name>/checkpoint.pt.
+  rollout/policy_lag_{min,mean,max}, rollout/{received_frames,dropped_lag,duplicates,gaps}. Checkpoints
+  (atomic) every --checkpoint-every updates and at exit; --resume continues from <logdir>/<name>/checkpoint.pt.
 - Metrics (`keys.metrics(run, "learner", "learner")`, ~1 s) and Status ("ready", "done", "stopped") for the
   launcher. After --total-steps env steps have been trained on: final checkpoint, status "done", exit 0.
   SIGTERM/SIGINT: finish the running update, checkpoint, status "stopped", exit 0.
@@ -50,10 +50,6 @@ LEARNER_ID = "learner"
 
 
 # ----- rollouts in ------------------------------------------------------------------------------------------------
-
-DISPATCH_COUNTERS = ("retries", "timeouts", "busy", "vanished", "gave_up")
-"""Dispatcher counters (actors' `Dispatcher.stats()`) logged as pool/<name>."""
-
 class Inbox:
     """Raw rollout payloads from a Zenoh callback into a FIFO; `drain` decodes and deduplicates them.
 
@@ -139,6 +135,10 @@ class SegmentBuffer:
 
 
 # ----- what the other processes report ----------------------------------------------------------------------------
+DISPATCH_COUNTERS = ("retries", "timeouts", "busy", "vanished", "gave_up")
+"""Dispatcher counters (actors' `Dispatcher.stats()`) logged as pool/<name>."""
+
+
 class Telemetry:
     """Worker and actor metrics (FIFO from a callback), worker liveliness; aggregated per logging window."""
 
