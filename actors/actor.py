@@ -371,8 +371,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--envs", type=int, default=8, help="environments stepped by this actor")
     p.add_argument("--env", default="E1", choices=["E1", "E2", "E3", "E4"], help="terrain kind")
     p.add_argument("--piles", type=int, default=600, help="piles per field")
-    p.add_argument("--feasibility", default="tfm", choices=["tfm", "kinematic"])
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--feasibility", default="tfm", choices=["tfm", "kinematic"],
+                   help="tfm: endpoint check here, NLP on the worker pool; kinematic: endpoint check only")
+    p.add_argument("--seed", type=int, default=0, help="seed of the envs' episodes and of action sampling")
     p.add_argument("--segment", type=int, default=64, help="frames per env per RolloutBatch")
     p.add_argument("--max-episode-steps", type=int, default=0, help="episode cap (0: the environment's 300)")
     p.add_argument("--frames-ahead", type=int, default=0,

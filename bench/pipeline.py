@@ -129,8 +129,8 @@ def main(argv=None) -> int:
     p.add_argument("--frames-per-batch", type=int, default=1024, help="frames per PPO update (PPO otherwise default)")
     p.add_argument("--actors", type=int, default=1, help="actor processes of the local runs")
     p.add_argument("--envs", type=int, default=8, help="envs per actor (and of the serial run)")
-    p.add_argument("--env", default="E1")
-    p.add_argument("--pool-requests", type=int, default=400)
+    p.add_argument("--env", default="E1", help="terrain of the serial and local runs (default %(default)s)")
+    p.add_argument("--pool-requests", type=int, default=400, help="recorded requests per pool round")
     p.add_argument("--concurrency", type=int, default=16, help="requests outstanding in the pool replay")
     p.add_argument("--pool-rounds", type=int, default=3, help="alternating 1- and 2-worker pool measurements")
     p.add_argument("--serial-threads", type=int, default=1,

@@ -242,24 +242,30 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     p = argparse.ArgumentParser(prog="python -m learner.learner", description=__doc__.split("\n\n")[0])
     p.add_argument("--endpoint", default=b.endpoint, help="router endpoint (default %(default)s)")
     p.add_argument("--run", default=b.run, help="run name (key prefix hexapod/<run>/)")
-    p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"])
-    p.add_argument("--piles", type=int, default=d.n_piles)
-    p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"])
-    p.add_argument("--total-steps", type=int, default=d.total_steps)
-    p.add_argument("--logdir", default=d.logdir)
-    p.add_argument("--name", default=d.name)
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--frames-per-batch", type=int, default=d.frames_per_batch)
+    p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"],
+                   help="terrain the actors step (recorded in config.json; default %(default)s)")
+    p.add_argument("--piles", type=int, default=d.n_piles, help="piles per field, Np (default %(default)s)")
+    p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"],
+                   help="how the actors decide transitions (recorded; default %(default)s)")
+    p.add_argument("--total-steps", type=int, default=d.total_steps,
+                   help="env steps to train on, then exit 0 (default %(default)s)")
+    p.add_argument("--logdir", default=d.logdir, help="TensorBoard / checkpoint root (default %(default)s)")
+    p.add_argument("--name", default=d.name, help="run directory under --logdir (default <env>_<feasibility>_<piles>_s<seed>)")
+    p.add_argument("--resume", action="store_true", help="continue from <logdir>/<name>/checkpoint.pt")
+    p.add_argument("--seed", type=int, default=d.seed, help="PPO seed (default %(default)s)")
+    p.add_argument("--frames-per-batch", type=int, default=d.frames_per_batch,
+                   help="env steps per PPO update (default %(default)s)")
     p.add_argument("--max-policy-lag", type=int, default=2,
                    help="drop segments acted with weights more than this many versions old")
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
+                   help="PPO updates between checkpoints (default %(default)s)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
     p.add_argument("--epochs", type=int, default=None, help="override PPOConfig.ppo_epochs")
     p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
                    help="PolicyConfig / PPOConfig overrides as deploy.serial's, e.g. policy.init_log_std=-1.6")
-    p.add_argument("--metrics-period", type=float, default=b.metrics_period)
+    p.add_argument("--metrics-period", type=float, default=b.metrics_period,
+                   help="seconds between the learner's Metrics puts (default %(default)s)")
     p.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
     a = p.parse_args(argv)
     P.keys.rollouts(a.run)
