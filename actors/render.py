@@ -88,14 +88,15 @@ def summary(records: list[StepRecord]) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="E1", choices=["E1", "E2", "E3", "E4"])
-    ap.add_argument("--piles", type=int, default=600)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--feasibility", default="tfm", choices=["tfm", "kinematic"])
+    ap.add_argument("--env", default="E1", choices=["E1", "E2", "E3", "E4"], help="terrain (default %(default)s)")
+    ap.add_argument("--piles", type=int, default=600, help="Np (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="reset seed of the episode drawn (default %(default)s)")
+    ap.add_argument("--feasibility", default="tfm", choices=["tfm", "kinematic"],
+                    help="how transitions are decided (default %(default)s)")
     ap.add_argument("--policy", default="random", help="random, greedy (sampling baseline) or a checkpoint path")
     ap.add_argument("--deterministic", action="store_true", help="checkpoint policy: mean actions, not samples")
-    ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--out", default="plan.png")
+    ap.add_argument("--steps", type=int, default=300, help="episode cap (default %(default)s)")
+    ap.add_argument("--out", default="plan.png", help="PNG to write (default %(default)s)")
     args = ap.parse_args(argv)
 
     from actors.env import make_checker

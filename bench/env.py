@@ -51,10 +51,10 @@ def run_core(mdp, actions, checker, seed: int):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=2000)
-    ap.add_argument("--env", default="E1")
-    ap.add_argument("--piles", type=int, default=600)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=2000, help="env steps timed (default %(default)s)")
+    ap.add_argument("--env", default="E1", help="terrain (default %(default)s)")
+    ap.add_argument("--piles", type=int, default=600, help="Np (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the episodes and actions (default %(default)s)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 

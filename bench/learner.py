@@ -30,13 +30,13 @@ from learner.synthetic import synthetic_batch  # noqa: E402
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(prog="python -m bench.learner", description=__doc__.split("\n\n")[0])
-    p.add_argument("--envs", type=int, default=8)
-    p.add_argument("--steps", type=int, default=256)
+    p.add_argument("--envs", type=int, default=8, help="env rows of the synthetic batch (default %(default)s)")
+    p.add_argument("--steps", type=int, default=256, help="steps per row: frames = envs × steps (default %(default)s)")
     p.add_argument("--episodes", type=int, default=3, help="episodes (distinct fields) per env row")
-    p.add_argument("--piles", type=int, default=600)
+    p.add_argument("--piles", type=int, default=600, help="Np (default %(default)s)")
     p.add_argument("--updates", type=int, default=3, help="timed updates (after one warm-up)")
-    p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--mini-batch", type=int, default=None)
+    p.add_argument("--epochs", type=int, default=None, help="override PPOConfig.ppo_epochs")
+    p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
     p.add_argument("--shared-encoder", action="store_true", help="critic reads the actor's GAT (detached)")
     p.add_argument("--no-dedup", action="store_true",
                    help="encode every frame's field instead of each distinct field once (for comparison)")

@@ -157,7 +157,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=300, help="transitions in total, split over E1, E2, E3")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the walks (default %(default)s)")
     ap.add_argument("--min-amplitude", type=float, default=0.03,
                     help="lower end of the log-uniform amplitude of the motion action dims (upper end 1)")
     ap.add_argument("--select-in-box", type=float, default=0.5,

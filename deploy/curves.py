@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m deploy.curves", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="a run directory with TensorBoard event files")
-    ap.add_argument("--out", default="curves.png")
+    ap.add_argument("--out", default="curves.png", help="PNG to write (default %(default)s)")
     ap.add_argument("--json", default=None, help="also write the raw curves as JSON")
     ap.add_argument("--smooth", type=float, default=0.0, help="EMA weight in [0, 1) (TensorBoard's slider)")
     a = ap.parse_args(argv)

@@ -261,12 +261,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m deploy.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="a learner.ppo checkpoint (checkpoint.pt)")
-    ap.add_argument("--env", required=True, choices=KINDS)
+    ap.add_argument("--env", required=True, choices=KINDS, help="terrain to evaluate on")
     ap.add_argument("--piles", type=int, default=600, help="Np (E4 ignores it: one fixed course)")
-    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--episodes", type=int, default=100, help="random start/target pairs (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed S (reset seeds 10_000_000 + 1000 S + i)")
-    ap.add_argument("--feasibility", default="tfm", choices=FEASIBILITY)
-    ap.add_argument("--out", default="results.json")
+    ap.add_argument("--feasibility", default="tfm", choices=FEASIBILITY,
+                    help="how transitions are decided during evaluation (default %(default)s)")
+    ap.add_argument("--out", default="results.json",
+                    help="JSON with the config, every episode and the metrics (default %(default)s)")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: os.cpu_count(); 1: in process)")
     ap.add_argument("--max-steps", type=int, default=300, help="episode cap (the paper's 300)")
     ap.add_argument("--sample", action="store_true",

@@ -180,14 +180,15 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m deploy.export", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--env", default="E3", choices=KINDS)
-    ap.add_argument("--piles", type=int, default=600)
+    ap.add_argument("--checkpoint", required=True, help="a learner.ppo checkpoint (checkpoint.pt)")
+    ap.add_argument("--env", default="E3", choices=KINDS, help="terrain (default %(default)s)")
+    ap.add_argument("--piles", type=int, default=600, help="Np (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="evaluation seed S, as in deploy.evaluate")
     ap.add_argument("--episode", type=int, default=0, help="episode index i under that seed")
-    ap.add_argument("--feasibility", default="tfm", choices=("tfm", "kinematic"))
-    ap.add_argument("--max-steps", type=int, default=300)
-    ap.add_argument("--out", default="plan.json")
+    ap.add_argument("--feasibility", default="tfm", choices=("tfm", "kinematic"),
+                    help="how the plan's transitions are decided (default %(default)s)")
+    ap.add_argument("--max-steps", type=int, default=300, help="episode cap (the paper's 300)")
+    ap.add_argument("--out", default="plan.json", help="plan JSON: footholds, CoM, attitude, joint angles")
     ap.add_argument("--png", default=None, help="also draw the coxa angles (Fig. 6) to this PNG")
     a = ap.parse_args(argv)
     if a.episode < 0:

@@ -37,17 +37,21 @@ from learner.ppo import PPOLearner, count_fields
 def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     d = TrainConfig()
     p = argparse.ArgumentParser(prog="python -m deploy.serial", description=__doc__.split("\n\n")[0])
-    p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"])
-    p.add_argument("--piles", type=int, default=d.n_piles)
-    p.add_argument("--total-steps", type=int, default=d.total_steps)
-    p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"])
-    p.add_argument("--logdir", default=d.logdir)
-    p.add_argument("--name", default=d.name)
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--num-envs", type=int, default=d.num_envs)
-    p.add_argument("--frames-per-batch", type=int, default=d.frames_per_batch)
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"], help="terrain (default %(default)s)")
+    p.add_argument("--piles", type=int, default=d.n_piles, help="piles per field, Np (default %(default)s)")
+    p.add_argument("--total-steps", type=int, default=d.total_steps, help="env steps to train on (default %(default)s)")
+    p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"],
+                   help="tfm: endpoint check + NLP in process; kinematic: endpoint check only (default %(default)s)")
+    p.add_argument("--logdir", default=d.logdir, help="TensorBoard / checkpoint root (default %(default)s)")
+    p.add_argument("--name", default=d.name,
+                   help="run directory under --logdir (default <env>_<feasibility>_<piles>_s<seed>)")
+    p.add_argument("--resume", action="store_true", help="continue from <logdir>/<name>/checkpoint.pt")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the envs and PPO (default %(default)s)")
+    p.add_argument("--num-envs", type=int, default=d.num_envs, help="envs stepped in parallel (default %(default)s)")
+    p.add_argument("--frames-per-batch", type=int, default=d.frames_per_batch,
+                   help="env steps per PPO update, a multiple of --num-envs (default %(default)s)")
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
+                   help="PPO updates between checkpoints (default %(default)s)")
     p.add_argument("--max-episode-steps", type=int, default=d.max_episode_steps,
                    help="episode cap (0: the environment's default, 300)")
     p.add_argument("--parallel", action="store_true", help="step the environments in worker processes")

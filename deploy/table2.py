@@ -136,12 +136,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m deploy.table2", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoints", default="checkpoints", help="root holding <ENV>_<tfm|kinematic>/checkpoint.pt")
-    ap.add_argument("--episodes", type=int, default=100)
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--out-md", default="table2.md")
-    ap.add_argument("--out-json", default="table2.json")
+    ap.add_argument("--episodes", type=int, default=100, help="episodes per cell (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=1,
+                    help="evaluation seed S, as in deploy.evaluate (default %(default)s)")
+    ap.add_argument("--out-md", default="table2.md", help="Markdown table beside the paper's numbers")
+    ap.add_argument("--out-json", default="table2.json", help="every cell's metrics as JSON")
     ap.add_argument("--workers", type=int, default=None, help="evaluation processes (default: os.cpu_count())")
-    ap.add_argument("--max-steps", type=int, default=300)
+    ap.add_argument("--max-steps", type=int, default=300, help="episode cap (the paper's 300)")
     ap.add_argument("--sample", action="store_true", help="sampled instead of deterministic actions (deploy.evaluate)")
     a = ap.parse_args(argv)
     if a.episodes < 1:
