@@ -211,14 +211,17 @@ class PileMDP:
     def candidates(self, terrain: Terrain, legs, com, euler, n: int) -> np.ndarray:
         """The n piles "nearest" to each leg's box centre at pose (com, euler), nearest first, by
         EnvConfig.candidate_metric: (len(legs), n) indices, or (n,) for one leg given as a scalar. All legs in one
-        vectorised pass (this runs 6 times per env step)."""
+        vectorised pass (twice per env step: the proposal's footholds and the next observation's local graph)."""
         one = np.ndim(legs) == 0
         legs = np.atleast_1d(legs)
         centres = self.robot.box_center_world(legs, com, euler)
         d = np.sum((terrain.piles[None, :, :2] - centres[:, None, :2]) ** 2, axis=-1)  # (L, P)
         box = self.cfg.candidate_metric == "box"
         k = min(max(n, CANDIDATE_POOL) if box else n, terrain.n)
-        idx = np.argpartition(d, k - 1, axis=1)[:, :k] if k < terrain.n else np.tile(np.arange(terrain.n), (len(legs), 1))
+        if k < terrain.n:
+            idx = np.argpartition(d, k - 1, axis=1)[:, :k]
+        else:
+            idx = np.tile(np.arange(terrain.n), (len(legs), 1))
         idx = np.take_along_axis(idx, np.lexsort((idx, np.take_along_axis(d, idx, axis=1))), axis=1)  # by distance
         if box:
             u = self.robot.box_coords(np.repeat(legs, k), terrain.piles[idx.ravel()], com, euler)
