@@ -8,8 +8,9 @@ action, its behaviour log-probability, the policy version); `PileMDP.propose` gi
 proposal (CoM left the field) commits at once; the others go to the feasibility back end, and each env commits
 when its verdict comes back. Back ends:
 
-- `PoolFeasibility` ("tfm" over the bus): the endpoint kinematic check runs here first (~0.1 ms, exactly the
-  pre-check a worker would run, so verdicts are identical); only requests that pass it go to the `Dispatcher`.
+- `PoolFeasibility` ("tfm" over the bus): the TFM's stages before the NLP run here first (`TFM.pre_decide`:
+  validation, endpoint check and, unless --no-actor-certificate, the certificate; the same code a worker runs,
+  so verdicts are identical); only requests they leave open go to the `Dispatcher`.
   Every env stays in flight; the actor acts as soon as the pool would otherwise run short of work (pending
   requests ≤ live workers × max in flight), so inference runs in batches and no worker idles.
 - `LocalFeasibility(check)`: decides in process (`TFM.kinematic_check` for "kinematic"; `TFM.check` for a
@@ -25,7 +26,9 @@ Rollout layout (one `RolloutBatch` per env per `--segment` consecutive frames; s
   "next.proprio", "next.reward" (1,) float32, "next.done" / "next.terminated" / "next.truncated" (1,) bool,
   "next.accepted" (1,) bool, "next.reason" (1,) int8 (index into REASON_CODES), "next.success" (1,) bool,
   "next.start_dist" (1,) float32 (m), "next.episode_reward" (1,) float32 (running return, as TorchRL's
-  RewardSum), "next.step_count" (1,) int16 (steps so far, as StepCounter). The field of ("next", ...) is the
+  RewardSum), "next.step_count" (1,) int16 (steps so far, as StepCounter), "next.stage" (1,) int8 (the TFM
+  stage that decided, index into common.transition.STAGE_CODES), "next.check_s" (1,) float32 (its check time,
+  s). The field of ("next", ...) is the
   frame's own field (a done step's next observation is the final one of its episode).
 - policy_version (T,): learner version of the weights each frame was acted with. info: "incarnation" (random per
   actor process: the learner deduplicates by (actor, incarnation, seq)), "env", "kind", "feasibility".
@@ -42,6 +45,7 @@ from common.threads import one_thread  # noqa: E402
 one_thread()  # before numpy is imported: one core per actor process
 
 import argparse  # noqa: E402
+import functools  # noqa: E402
 import signal  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
@@ -54,8 +58,8 @@ import torch  # noqa: E402
 
 from actors.mdp import REASON_CODES, PileMDP, State  # noqa: E402
 from common import protocol as P  # noqa: E402
-from common.config import BusConfig, EnvConfig, PolicyConfig  # noqa: E402
-from common.transition import FeasibilityResult  # noqa: E402
+from common.config import BusConfig, EnvConfig, PolicyConfig, TFMConfig  # noqa: E402
+from common.transition import FeasibilityResult, stage_and_time  # noqa: E402
 
 FIELD_KEYS = ("piles", "pile_mask", "knn", "field_id")
 """Per-episode observation entries: sent once per segment and episode in `RolloutBatch.fields`."""
@@ -66,6 +70,7 @@ OUTCOME = {  # name → (dtype on the wire, dtype on the learner)
     "truncated": (np.bool_, torch.bool), "accepted": (np.bool_, torch.bool), "reason": (np.int8, torch.int64),
     "success": (np.bool_, torch.bool), "start_dist": (np.float32, torch.float32),
     "episode_reward": (np.float32, torch.float32), "step_count": (np.int16, torch.int64),
+    "stage": (np.int8, torch.int64), "check_s": (np.float32, torch.float32),
 }
 """("next", name) entries of every frame, each of shape (1,)."""
 
@@ -99,16 +104,17 @@ class LocalFeasibility:
 
 
 class PoolFeasibility:
-    """The remote TFM: local endpoint pre-check, then the `Dispatcher` for requests that pass it."""
+    """The remote TFM: the stages before the NLP here (`pre_decide(request)` → a result, or None when only the
+    NLP can decide), then the `Dispatcher` for the requests they leave open."""
 
-    def __init__(self, dispatcher, prefilter):
-        self.dispatcher, self.prefilter = dispatcher, prefilter
-        self._local = LocalFeasibility(prefilter)
+    def __init__(self, dispatcher, pre_decide):
+        self.dispatcher, self.pre_decide = dispatcher, pre_decide
+        self._local = LocalFeasibility(pre_decide)
         self.remote = 0
 
     def submit(self, rid, request) -> None:
-        pre = self.prefilter(request)
-        if pre.feasible:  # only the NLP is left to decide: a worker's job
+        pre = self.pre_decide(request)
+        if pre is None:  # only the NLP is left to decide: a worker's job
             self.remote += 1
             self.dispatcher.submit(rid, request)
         else:
@@ -296,12 +302,13 @@ class Actor:
         nobs = self.mdp.observe(step.state)
         env.ep_reward += step.reward
         done = step.terminated or step.truncated
+        stage, check_s = stage_and_time(result)
         env.frames.append({
             "episode": env.state.episode, "obs": env.obs, "next": nobs, "action": action, "log_prob": log_prob,
             "version": version, "reward": step.reward, "done": done, "terminated": step.terminated,
             "truncated": step.truncated, "accepted": step.accepted, "reason": REASON_CODES.index(step.reason),
             "success": step.success, "start_dist": env.state.episode.start_target_dist,
-            "episode_reward": env.ep_reward, "step_count": step.state.step,
+            "episode_reward": env.ep_reward, "step_count": step.state.step, "stage": stage, "check_s": check_s,
         })  # fmt: skip
         self.steps += 1
         if done:
@@ -373,6 +380,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--piles", type=int, default=600, help="piles per field")
     p.add_argument("--feasibility", default="tfm", choices=["tfm", "kinematic"],
                    help="tfm: endpoint check here, NLP on the worker pool; kinematic: endpoint check only")
+    p.add_argument("--certificate", action=argparse.BooleanOptionalAction, default=TFMConfig().certificate,
+                   help="the TFM's certificate stage before the NLP (default on)")
+    p.add_argument("--actor-certificate", action=argparse.BooleanOptionalAction, default=b.actor_certificate,
+                   help="tfm: run the certificate here and send only what it cannot decide to the pool "
+                        "(default on; off: the endpoint check here, the rest on the workers)")
     p.add_argument("--seed", type=int, default=0, help="seed of the envs' episodes and of action sampling")
     p.add_argument("--segment", type=int, default=64, help="frames per env per RolloutBatch")
     p.add_argument("--max-episode-steps", type=int, default=0, help="episode cap (0: the environment's 300)")
@@ -413,7 +425,8 @@ def main(argv=None) -> int:
 
     policy_cfg = PolicyConfig(**parse_overrides(a.set)["policy"])
     over = {"max_steps": a.max_episode_steps} if a.max_episode_steps else {}
-    env_cfg = EnvConfig(kind=a.env, n_piles=a.piles, feasibility=a.feasibility, **over)
+    env_cfg = EnvConfig(kind=a.env, n_piles=a.piles, feasibility=a.feasibility,
+                        tfm=TFMConfig(certificate=a.certificate), **over)
     tfm = TFM(env_cfg.robot, env_cfg.tfm)
     with open_session(a.endpoint, path=a.config) as bus:
         weights = WeightsFollower(bus, a.run)
@@ -426,7 +439,7 @@ def main(argv=None) -> int:
             from actors.dispatcher import Dispatcher
 
             dispatcher = Dispatcher(bus, a.run)
-            feas = PoolFeasibility(dispatcher, tfm.kinematic_check)
+            feas = PoolFeasibility(dispatcher, functools.partial(tfm.pre_decide, certify=a.actor_certificate))
         else:
             feas = LocalFeasibility(tfm.kinematic_check)
         actor = Actor(env_cfg, a.id, make_actor(policy_cfg), feas, lambda m: pub.put(P.encode(m)), a.envs,

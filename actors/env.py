@@ -1,8 +1,9 @@
 """`PileEnv`: the pile MDP (actors/mdp.py) as a TorchRL environment, with an in-process feasibility checker.
 
 The observation follows common/observation.py. Besides it every step writes, for metrics:
-"accepted" (bool), "reason" (int, index into actors.mdp.REASON_CODES), "success" (bool) and "start_dist"
-(start–target distance, m; AES = steps / start_dist in mm).
+"accepted" (bool), "reason" (int, index into actors.mdp.REASON_CODES), "success" (bool), "start_dist"
+(start–target distance, m; AES = steps / start_dist in mm), "stage" (int, the TFM stage that decided, index into
+common.transition.STAGE_CODES) and "check_s" (the check's time, s).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from torchrl.envs import EnvBase
 from actors.mdp import REASON_CODES, PileMDP, State
 from common.config import EnvConfig
 from common.observation import ACTION_DIM, KNN, PROPRIO_DIM
+from common.transition import STAGE_CODES, stage_and_time
 
 FEASIBILITY = ("tfm", "kinematic")
 
@@ -55,6 +57,8 @@ class PileEnv(EnvBase):
             reason=Categorical(len(REASON_CODES), shape=(1,), dtype=torch.int64),
             success=Binary(n=1, shape=(1,), dtype=torch.bool),
             start_dist=Unbounded(shape=(1,), dtype=torch.float32),
+            stage=Categorical(len(STAGE_CODES), shape=(1,), dtype=torch.int64),
+            check_s=Unbounded(shape=(1,), dtype=torch.float32),
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=(ACTION_DIM,), dtype=torch.float32)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32)
@@ -67,12 +71,15 @@ class PileEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
 
-    def _obs(self, accepted: bool, reason: str, success: bool) -> dict:
+    def _obs(self, accepted: bool, reason: str, success: bool, result=None) -> dict:
         obs = {k: torch.from_numpy(v) for k, v in self.mdp.observe(self.state).items()}
         obs["accepted"] = torch.tensor([accepted])
         obs["reason"] = torch.tensor([REASON_CODES.index(reason)])
         obs["success"] = torch.tensor([success])
         obs["start_dist"] = torch.tensor([self.state.episode.start_target_dist], dtype=torch.float32)
+        stage, check_s = stage_and_time(result)
+        obs["stage"] = torch.tensor([stage])
+        obs["check_s"] = torch.tensor([check_s], dtype=torch.float32)
         return obs
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -83,9 +90,9 @@ class PileEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict["action"].detach().cpu().numpy()
-        step, _, _ = self.mdp.step(self.state, action, self.checker)
+        step, _, result = self.mdp.step(self.state, action, self.checker)
         self.state = step.state
-        obs = self._obs(step.accepted, step.reason, step.success)
+        obs = self._obs(step.accepted, step.reason, step.success, result)
         return TensorDict(
             {
                 **obs,

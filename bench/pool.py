@@ -30,60 +30,11 @@ from contextlib import nullcontext
 
 import numpy as np
 
+from bench.requests import hard_requests, make_requests, record_requests  # noqa: F401 (re-exported)
 from common.bus import Bus, free_endpoint, open_session, router
-from common.config import RobotConfig
-from common.robot import TRIPODS, Hexapod
 from common.transition import TransitionRequest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def make_requests(n: int, seed: int = 0, scale: float = 0.012, com=(0.6, 0.6, 0.075)) -> list[TransitionRequest]:
-    """n transitions at rest: stance feet at their box centres at the start pose, swing targets at their box
-    centres at the target pose, both on flat ground (z = 0); target CoM = start + U(±scale) in x, y and
-    U(±scale/2) in z; tripods alternate. scale 0.012 → nearly all feasible (NLP solved); 0.025 → a mix with
-    kinematic rejections."""
-    hx, rng = Hexapod(), np.random.default_rng(seed)
-    com0, eu = np.asarray(com, dtype=float), np.zeros(3)
-    out = []
-    for i in range(n):
-        c = i % 2
-        d = rng.uniform(-scale, scale, 3) * np.array([1.0, 1.0, 0.5])
-        com1 = com0 + d
-        stance = hx.box_center_world(TRIPODS[c], com0, eu)
-        swing = hx.box_center_world(TRIPODS[1 - c], com1, eu)
-        stance[:, 2] = swing[:, 2] = 0.0
-        out.append(TransitionRequest(com0.copy(), eu.copy(), com1, eu.copy(), stance, swing, c,
-                                     RobotConfig().step_duration))
-    return out
-
-
-def record_requests(n: int, seed: int = 0, kinds=("E1", "E2", "E3")) -> list[TransitionRequest]:
-    """n transitions that the pile MDP proposes and that pass the endpoint (kinematic) check, i.e. what actors
-    send to the pool, split over `kinds` (600 piles). The walk is bench.tfm's (seeded random actions: log-uniform
-    motion amplitude ≥ 0.03, in-box footholds with probability 0.5); a step that passes is committed as feasible
-    (the NLP has rejected none such in training) so the requests come from states all along episodes."""
-    from actors.mdp import PileMDP
-    from bench.tfm import draw_action
-    from common.config import EnvConfig
-    from feasibility_workers.tfm import TFM
-
-    out: list[TransitionRequest] = []
-    for j, kind in enumerate(kinds):
-        mdp = PileMDP(EnvConfig(kind=kind, n_piles=600))
-        check = TFM(mdp.cfg.robot, mdp.cfg.tfm).kinematic_check
-        rng = np.random.default_rng([seed, j])
-        state = mdp.reset(int(rng.integers(2**31)))
-        while len(out) < n * (j + 1) // len(kinds):
-            prop = mdp.propose(state, draw_action(rng, mdp, state, 0.03, 0.5))
-            res = check(prop.request) if prop.request is not None else None
-            if res is not None and res.feasible:
-                out.append(prop.request)
-            step = mdp.commit(state, prop, res)
-            state = step.state
-            if step.terminated or step.truncated:
-                state = mdp.reset(int(rng.integers(2**31)))
-    return out
 
 
 def spawn_worker(endpoint: str, run: str, wid: str, quiet: bool = True) -> subprocess.Popen:

@@ -100,6 +100,11 @@ class TFMConfig:
     feasibility get's timeout (BusConfig.request_timeout)."""
     check_tol: float = 1e-5
     """Independent check: the returned point must violate no constraint by more than this (scaled units)."""
+    certificate: bool = True
+    """Run the certificate stage between the endpoint check and the NLP (fast mode): a closed-form point of the
+    NLP's decision vector tested against the NLP's own rows; if it passes, the transition is feasible without a
+    solve (feasibility_workers/certificate.py). It never says "infeasible", so verdicts do not change; False
+    sends every kinematically valid request to the NLP, as before."""
     reference_max_iter: int = 3000
     """Iteration cap of the reference mode used to validate the fast mode."""
     reference_tol: float = 1e-10
@@ -291,6 +296,9 @@ class TrainConfig:
     max_episode_steps: int = 0
     """Episode cap override for the environments (0: EnvConfig.max_steps, the paper's 300); for short debugging
     and smoke runs."""
+    certificate: bool = True
+    """TFMConfig.certificate of the run's TFMs: the certificate stage before the NLP (False: every kinematically
+    valid step costs a solve, as before; the verdicts are the same)."""
 
 
 @dataclass(frozen=True)
@@ -319,6 +327,11 @@ class BusConfig:
     in-flight bound times the expected number of actors."""
     metrics_period: float = 1.0
     """Seconds between two Metrics puts of a worker or dispatcher owner."""
+    actor_certificate: bool = True
+    """Actors run the TFM's stages before the NLP themselves (validation, endpoint check, certificate) and send
+    only the requests the certificate could not decide to the pool. False: actors run the endpoint check only
+    and every kinematically valid request travels to a worker, which runs the certificate there. Measured with
+    bench.pipeline: see the README's runtime table."""
 
 
 def parse_overrides(items: list[str]) -> dict[str, dict]:

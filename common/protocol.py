@@ -26,14 +26,14 @@ from typing import Any, Callable
 import numpy as np
 
 from common.codec import ProtocolError, packb, to_numpy, to_torch, unpackb
-from common.transition import FeasibilityResult, Reason, TransitionRequest
+from common.transition import FeasibilityResult, Reason, Stage, TransitionRequest
 
 __all__ = [
     "SCHEMA_VERSION", "ProtocolError", "keys", "FeasibilityRequest", "FeasibilityReply", "ErrorReply", "Weights",
     "RolloutBatch", "Metrics", "Status", "encode", "decode", "MESSAGE_TYPES",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Bumped whenever a message's fields change; peers with another version are rejected, not misread."""
 
 ROOT = "hexapod"
@@ -215,6 +215,7 @@ TRANSITION_SPEC = {
 RESULT_SPEC = {
     "feasible": _bool, "reason": lambda x: (_str(x), _one_of({r.value for r in Reason})(x)),
     "solve_time": _float, "iterations": _int, "message": _str,
+    "stage": lambda x: (_str(x), _one_of({s.value for s in Stage})(x)), "margin": _opt(_float),
 }
 """Shape of `FeasibilityResult.as_dict()` on the wire."""
 

@@ -23,13 +23,37 @@ class Reason(str, enum.Enum):
     """Endpoints are kinematically valid, but no force/state trajectory satisfies the SRBD, the stance boxes along
     the horizon, unilateral forces and the friction cones (or the solver could not prove one)."""
     TIME_LIMIT = "time_limit"
-    """The solver hit its wall-clock cap; classified infeasible."""
+    """The solver hit its CPU- or wall-time cap (or no worker answered); classified infeasible."""
     INVALID_INPUT = "invalid_input"
     """NaN, wrong shape or positions far outside the field; the solver was not called."""
 
     @property
     def kinematic(self) -> bool:
         return self in (Reason.KINEMATIC_START, Reason.KINEMATIC_END, Reason.SWING_UNREACHABLE)
+
+
+class Stage(str, enum.Enum):
+    """Which stage of the TFM decided a request (cheapest first)."""
+
+    NONE = "none"
+    """Not decided by a TFM (e.g. the dispatcher gave up on it)."""
+    INPUT = "input"
+    """Input validation: malformed request."""
+    ENDPOINT = "endpoint"
+    """The endpoint kinematic check (boxes at t = 0 and t = T): rejected, or accepted by the kinematic baseline."""
+    CERTIFICATE = "certificate"
+    """A closed-form witness satisfied every NLP row: feasible without a solve."""
+    NLP = "nlp"
+    """The Ipopt solve."""
+
+
+STAGE_CODES: tuple[str, ...] = tuple(s.value for s in Stage)
+"""Integer code of every stage, as written in the rollouts' "stage" entry."""
+
+
+def stage_and_time(result: "FeasibilityResult | None") -> tuple[int, float]:
+    """(STAGE_CODES index, check time s) of a step's verdict; (0, 0.0) for a step no TFM saw (boundary)."""
+    return (0, 0.0) if result is None else (STAGE_CODES.index(result.stage.value), float(result.solve_time))
 
 
 @dataclass(frozen=True)
@@ -84,6 +108,10 @@ class FeasibilityResult:
     """Ipopt iterations (0 when the NLP was not reached)."""
     message: str = ""
     """Solver status or the description of an invalid input."""
+    stage: Stage = Stage.NONE
+    """The stage that decided."""
+    margin: float | None = None
+    """Certificate stage: the witness's smallest inequality slack (scaled units); None otherwise."""
     trajectory: dict | None = field(default=None, repr=False)
     """Optional: {"t": (N+1,), "x": (N+1, 12), "f": (N, 3, 3)} for plots."""
 
@@ -94,8 +122,12 @@ class FeasibilityResult:
             "solve_time": float(self.solve_time),
             "iterations": int(self.iterations),
             "message": self.message,
+            "stage": self.stage.value,
+            "margin": None if self.margin is None else float(self.margin),
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> "FeasibilityResult":
-        return cls(bool(d["feasible"]), Reason(d["reason"]), float(d["solve_time"]), int(d["iterations"]), str(d.get("message", "")))
+        return cls(bool(d["feasible"]), Reason(d["reason"]), float(d["solve_time"]), int(d["iterations"]),
+                   str(d.get("message", "")), Stage(d.get("stage", "none")),
+                   None if d.get("margin") is None else float(d["margin"]))

@@ -31,7 +31,7 @@ import time
 
 from common import protocol as P
 from common.bus import free_endpoint, router
-from common.config import TrainConfig
+from common.config import BusConfig, TrainConfig
 from deploy.progress import fmt_eta
 from deploy.procs import Child, stop_in_order
 
@@ -40,7 +40,7 @@ STOP_TIMEOUT = {"actor": 20.0, "learner": 300.0, "worker": 20.0}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    d = TrainConfig()
+    d, b = TrainConfig(), BusConfig()
     p = argparse.ArgumentParser(prog="python -m deploy.local", description=__doc__.split("\n\n")[0])
     p.add_argument("--actors", type=int, default=2, help="actor processes")
     p.add_argument("--workers", type=int, default=2, help="feasibility worker processes (tfm only)")
@@ -51,6 +51,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--piles", type=int, default=d.n_piles, help="piles per field, Np (default %(default)s)")
     p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"],
                    help="tfm: endpoint check + NLP on the worker pool; kinematic: endpoint check only, no workers")
+    p.add_argument("--certificate", action=argparse.BooleanOptionalAction, default=d.certificate,
+                   help="the TFM's certificate stage before the NLP (default on; off: a solve per valid step)")
+    p.add_argument("--actor-certificate", action=argparse.BooleanOptionalAction, default=b.actor_certificate,
+                   help="actors run the certificate and send only what it cannot decide to the pool (default on; "
+                        "off: the workers run it)")
     p.add_argument("--logdir", default=d.logdir, help="TensorBoard / checkpoint root (default %(default)s)")
     p.add_argument("--name", default=d.name, help="run name (default <env>_<feasibility>_<piles>_s<seed>)")
     p.add_argument("--resume", action="store_true", help="continue from <logdir>/<name>/checkpoint.pt")
@@ -93,6 +98,7 @@ def make_children(a: argparse.Namespace, endpoint: str) -> list[Child]:
     logs = os.path.join(run_dir, "logs")
     common = ["--endpoint", endpoint, "--run", a.run]
     env = ["--env", a.env, "--piles", str(a.piles), "--feasibility", a.feasibility]
+    cert = [] if a.certificate else ["--no-certificate"]
     learner = ["learner.learner", *common, *env, "--total-steps", str(a.total_steps), "--logdir", a.logdir,
                "--name", a.name, "--seed", str(a.seed), "--frames-per-batch", str(a.frames_per_batch),
                "--max-policy-lag", str(a.max_policy_lag), "--checkpoint-every", str(a.checkpoint_every),
@@ -106,10 +112,11 @@ def make_children(a: argparse.Namespace, endpoint: str) -> list[Child]:
     for i in range(a.actors):
         cmd = ["actors.actor", *common, *env, "--id", f"a{i}", "--envs", str(a.envs_per_actor),
                "--seed", str(a.seed * 1000 + i), "--segment", str(a.segment),
-               "--max-episode-steps", str(a.max_episode_steps), "--frames-ahead", str(frames_ahead(a)), *over]
+               "--max-episode-steps", str(a.max_episode_steps), "--frames-ahead", str(frames_ahead(a)), *cert, *over]
+        cmd += [] if a.actor_certificate else ["--no-actor-certificate"]
         out.append(Child(f"actor a{i}", "actor", cmd, os.path.join(logs, f"actor_a{i}.log")))
     for i in range(a.workers if a.feasibility == "tfm" else 0):
-        cmd = ["feasibility_workers.worker", *common, "--id", f"w{i}"]
+        cmd = ["feasibility_workers.worker", *common, "--id", f"w{i}", *cert]
         out.append(Child(f"worker w{i}", "worker", cmd, os.path.join(logs, f"worker_w{i}.log")))
     return out
 

@@ -28,7 +28,7 @@ from dataclasses import asdict
 
 import torch
 
-from common.config import PolicyConfig, PPOConfig, TrainConfig, parse_overrides
+from common.config import PolicyConfig, PPOConfig, TFMConfig, TrainConfig, parse_overrides
 from learner.metrics import RunningEpisodes, batch_stats, episode_records, write_scalars
 from deploy.progress import fmt_eta
 from learner.ppo import PPOLearner, count_fields
@@ -60,6 +60,8 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
     p.add_argument("--lr", type=float, default=None, help="override PPOConfig.lr")
     p.add_argument("--entropy-coeff", type=float, default=None, help="override PPOConfig.entropy_coeff")
+    p.add_argument("--certificate", action=argparse.BooleanOptionalAction, default=d.certificate,
+                   help="the TFM's certificate stage before the NLP (default on; off: a solve per valid step)")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override PolicyConfig / PPOConfig fields, e.g. policy.init_log_std=-0.5 ppo.gamma=0.98")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -79,6 +81,7 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
         seed=a.seed,
         resume=a.resume,
         max_episode_steps=a.max_episode_steps,
+        certificate=a.certificate,
     )
     return cfg, a
 
@@ -90,6 +93,7 @@ def make_envs(cfg: TrainConfig, seed: int, parallel: bool = False):
     from actors.env import make_env
 
     over = {"max_steps": cfg.max_episode_steps} if cfg.max_episode_steps else {}
+    over["tfm"] = TFMConfig(certificate=cfg.certificate)
     fns = [
         functools.partial(make_env, cfg.env, cfg.n_piles, seed=seed * 7919 + i, feasibility=cfg.feasibility, **over)
         for i in range(cfg.num_envs)

@@ -1,12 +1,15 @@
 """Transition feasibility model (§3.3): is one tripod transition physically possible?
 
-A request is decided in three stages, cheapest first:
+A request is decided in four stages, cheapest first:
 
 1. `validate`: malformed or absurd inputs (NaN, wrong shapes, positions far off the field) are rejected as
    INVALID_INPUT and never reach the solver.
 2. `endpoint_check` (numpy, ~0.1 ms): the kinematic boxes of eq. (7) at t = 0 and t = T. This is also the
    paper's "kinematic model" baseline (the policy trained without the TFM).
-3. The NLP: direct multiple shooting of the single-rigid-body dynamics (eqs. 8–10) with explicit Euler over N
+3. The certificate (`feasibility_workers.certificate`, ~0.3 ms): a point of the NLP's own decision vector built in
+   closed form and tested against the NLP's own constraint rows and bounds. If it passes, it is a witness and the
+   transition is feasible without a solve; if not, it proves nothing and stage 4 decides.
+4. The NLP: direct multiple shooting of the single-rigid-body dynamics (eqs. 8–10) with explicit Euler over N
    intervals, stance boxes along the horizon (eq. 7), unilateral forces (eq. 11) and linearised friction cones
    (eq. 12), minimising Σ dt |f|² (eq. 6). It is built once per `TFM` and solved with new parameters per call.
 
@@ -27,7 +30,7 @@ import numpy as np
 
 from common.config import RobotConfig, TerrainConfig, TFMConfig
 from common.robot import TRIPODS, Hexapod
-from common.transition import FeasibilityResult, Reason, TransitionRequest
+from common.transition import FeasibilityResult, Reason, Stage, TransitionRequest
 
 NX = 12
 """State x = (r (3), v (3), θ = (roll, pitch, yaw) (3), ω body-frame angular velocity (3))."""
@@ -87,7 +90,7 @@ def validate(
 
 
 def _invalid(message: str) -> FeasibilityResult:
-    return FeasibilityResult(False, Reason.INVALID_INPUT, message=message)
+    return FeasibilityResult(False, Reason.INVALID_INPUT, message=message, stage=Stage.INPUT)
 
 
 # ----- stage 2: endpoint kinematics (numpy) ----------------------------------------------------------------------
@@ -203,7 +206,10 @@ class TFM:
     costs a numpy pre-check plus, for kinematically valid requests, one Ipopt solve.
 
     CLASSIFICATION RULE. A request is feasible iff
-      (a) it is valid and the endpoint check passes (stance boxes at 0 and T, swing boxes at T), AND
+      (a) it is valid and the endpoint check passes (stance boxes at 0 and T, swing boxes at T), AND EITHER
+      (w) the certificate stage (tfm_cfg.certificate, fast mode only) finds a point that satisfies every row of
+          the NLP's g within check_tol of lbg/ubg and the bounds lbz/ubz within check_tol (the same rows and
+          bounds Ipopt is given), OR
       (b) Ipopt's return_status is exactly "Solve_Succeeded" (not "Solved_To_Acceptable_Level": `stats["success"]`
           is also true for that exit, which STACK.md found wrong in tests), AND
       (c) an independent numpy re-evaluation of every constraint at the returned point (`constraint_violation`:
@@ -214,9 +220,12 @@ class TFM:
     A solve that fails to converge within max_iter is therefore "infeasible": the fast mode is allowed to be
     conservative, never optimistic.
 
-    mode "fast": the training settings (max_iter, tol, max_cpu_time, max_wall_time from TFMConfig). mode
-    "reference": a tight solve (reference_tol, reference_max_iter, no practical time cap) used only to validate
-    the fast mode. Its rule differs in one point: "Solved_To_Acceptable_Level" also counts for (b). At
+    (w) can only add "feasible" verdicts that come with a witness in hand; "infeasible" still comes only from (a)
+    or the NLP. The result's `stage` says which stage decided and, for (w), `margin` the witness's smallest slack.
+
+    mode "fast": the training settings (max_iter, tol, max_cpu_time, max_wall_time from TFMConfig), certificate
+    first. mode "reference": no certificate and a tight solve (reference_tol, reference_max_iter, no practical
+    time cap), used only to validate the fast mode. Its rule differs in one point: "Solved_To_Acceptable_Level" also counts for (b). At
     reference_tol = 1e-10 MUMPS sometimes cannot reach the tolerance and Ipopt stops after 15 iterations at the
     acceptable level (KKT error ≤ 1e-6) on a point that (c) certifies as feasible; treating that as infeasible
     made the reference, not the fast mode, wrong (seen once in 200 boundary cases). Feasibility is what (c)
@@ -236,6 +245,11 @@ class TFM:
         self._success = (_SUCCESS_STATUS,) if mode == "fast" else (_SUCCESS_STATUS, _ACCEPTABLE_STATUS)
         self._lbg, self._ubg, self._lbz, self._ubz = None, None, None, None
         self._solver, self._g_fun = self._build()
+        self.certifier = None
+        if self.cfg.certificate and mode == "fast":
+            from feasibility_workers.certificate import Certifier
+
+            self.certifier = Certifier(self)
         self.build_s = time.perf_counter() - t0
 
     # ----- construction -------------------------------------------------------------------------------------
@@ -382,9 +396,22 @@ class TFM:
         t0 = time.perf_counter()
         pre = self._pre_check(request)
         if pre is None:
-            pre = FeasibilityResult(True, Reason.OK, message="endpoint kinematics only")
+            pre = FeasibilityResult(True, Reason.OK, message="endpoint kinematics only", stage=Stage.ENDPOINT)
         pre.solve_time = time.perf_counter() - t0
         return pre
+
+    def pre_decide(self, request: TransitionRequest, certify: bool = True, mu: float | None = None
+                   ) -> FeasibilityResult | None:
+        """What the stages before the NLP decide: an invalid/endpoint rejection or (with `certify` and the stage
+        on) a certified "feasible"; None when only the NLP can decide. Actors run this before dispatching, so
+        only that rest travels to the pool."""
+        t0 = time.perf_counter()
+        result = self._pre_check(request)
+        if result is None and certify:
+            result = self._certify(request, mu, False)
+        if result is not None:
+            result.solve_time = time.perf_counter() - t0
+        return result
 
     def check(self, request: TransitionRequest, with_trajectory: bool = False, mu: float | None = None
               ) -> FeasibilityResult:
@@ -394,11 +421,11 @@ class TFM:
         with_trajectory: attach {"t", "x" (N+1, 12), "f" (N, 3, 3) newtons} whenever the NLP ran.
         """
         t0 = time.perf_counter()
-        pre = self._pre_check(request)
-        if pre is not None:
-            pre.solve_time = time.perf_counter() - t0
-            return pre
-        result = self._solve(request, with_trajectory, mu)
+        result = self._pre_check(request)
+        if result is None:
+            result = self._certify(request, mu, with_trajectory)
+        if result is None:
+            result = self._solve(request, with_trajectory, mu)
         result.solve_time = time.perf_counter() - t0
         return result
 
@@ -408,8 +435,31 @@ class TFM:
             return bad
         reason = endpoint_check(self.robot, request)
         if reason is not None:
-            return FeasibilityResult(False, reason, message=f"endpoint check: {reason.value}")
+            return FeasibilityResult(False, reason, message=f"endpoint check: {reason.value}", stage=Stage.ENDPOINT)
         return None
+
+    def witness(self, request: TransitionRequest, mu: float | None = None):
+        """The certificate stage's `Witness` for a request that passed the pre-check, or None (also when the
+        stage is off). The caller must have run the pre-check: the witness covers the NLP rows only."""
+        if self.certifier is None:
+            return None
+        return self.certifier.witness(request, self.robot.cfg.friction if mu is None else mu)
+
+    def _certify(self, request: TransitionRequest, mu: float | None, with_trajectory: bool
+                 ) -> FeasibilityResult | None:
+        w = self.witness(request, mu)
+        if w is None:
+            return None
+        message = f"certificate ({w.profile}{' + LP' if w.lp else ''}); max violation {w.violation:.2e}"
+        result = FeasibilityResult(True, Reason.OK, message=message, stage=Stage.CERTIFICATE, margin=w.margin)
+        if with_trajectory:
+            result.trajectory = self._trajectory(request, *self.unpack(w.z, request))
+        return result
+
+    def _trajectory(self, request: TransitionRequest, xs: np.ndarray, us: np.ndarray) -> dict:
+        n = self.cfg.n_intervals
+        f = us * self.robot.cfg.mass * self.robot.cfg.gravity
+        return {"t": np.linspace(0.0, request.duration, n + 1), "x": xs, "f": f}
 
     def _solve(self, request: TransitionRequest, with_trajectory: bool, mu: float | None) -> FeasibilityResult:
         p = self.parameters(request, mu)
@@ -417,7 +467,7 @@ class TFM:
             sol = self._solver(x0=self.initial_guess(request), p=p, lbx=self._lbz, ubx=self._ubz,
                                lbg=self._lbg, ubg=self._ubg)
         except RuntimeError as exc:  # CasADi still raises on some internal errors with error_on_fail off
-            return FeasibilityResult(False, Reason.DYNAMICS, message=f"solver error: {exc}")
+            return FeasibilityResult(False, Reason.DYNAMICS, message=f"solver error: {exc}", stage=Stage.NLP)
         stats = self._solver.stats()
         status = str(stats.get("return_status", "unknown"))
         iterations = int(stats.get("iter_count", 0))
@@ -431,9 +481,8 @@ class TFM:
         else:
             reason = Reason.DYNAMICS
         message = f"{status}; max violation {violation:.2e}"
-        result = FeasibilityResult(reason is Reason.OK, reason, iterations=iterations, message=message)
+        result = FeasibilityResult(reason is Reason.OK, reason, iterations=iterations, message=message,
+                                   stage=Stage.NLP)
         if with_trajectory:
-            n = self.cfg.n_intervals
-            f = us * self.robot.cfg.mass * self.robot.cfg.gravity
-            result.trajectory = {"t": np.linspace(0.0, request.duration, n + 1), "x": xs, "f": f}
+            result.trajectory = self._trajectory(request, xs, us)
         return result

@@ -35,7 +35,7 @@ from zenoh.handlers import Callback  # noqa: E402
 from common import protocol as P  # noqa: E402
 from common.bus import Bus, open_session  # noqa: E402
 from common.codec import unpackb  # noqa: E402
-from common.config import BusConfig  # noqa: E402
+from common.config import BusConfig, TFMConfig  # noqa: E402
 
 
 def limit_threads() -> None:
@@ -255,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run", default=d.run, help="run name (key prefix hexapod/<run>/)")
     ap.add_argument("--id", required=True, help="worker id, unique in the run (letters, digits, _ . -)")
     ap.add_argument("--mode", default="fast", choices=("fast", "reference"), help="TFM mode")
+    ap.add_argument("--certificate", action=argparse.BooleanOptionalAction, default=TFMConfig().certificate,
+                    help="certificate stage before the NLP (fast mode; default on)")
     ap.add_argument("--queue", type=int, default=d.worker_queue, help="queued requests before answering busy")
     ap.add_argument("--metrics-period", type=float, default=d.metrics_period, help="seconds between metrics")
     ap.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
@@ -264,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     limit_threads()
     from feasibility_workers.tfm import TFM
 
-    tfm = TFM(mode=args.mode)
+    tfm = TFM(tfm_cfg=TFMConfig(certificate=args.certificate), mode=args.mode)
     with open_session(args.endpoint, path=args.config) as bus:
         worker = Worker(bus, args.run, args.id, tfm=tfm, queue_size=args.queue, metrics_period=args.metrics_period)
         for sig in (signal.SIGTERM, signal.SIGINT):

@@ -9,6 +9,8 @@ from collections import deque
 import torch
 from tensordict import TensorDictBase
 
+from common.transition import STAGE_CODES
+
 try:
     from actors.mdp import REASON_CODES
 except Exception:  # pragma: no cover - the learner may run without the actor package's dependencies
@@ -32,6 +34,9 @@ def batch_stats(batch: TensorDictBase) -> dict[str, float]:
         share = counts / counts.sum().clamp_min(1)
         for name, v in zip(REASON_CODES, share.tolist()):
             out[f"reason/{name}"] = v
+    if "stage" in nxt.keys():
+        out.update(stage_stats(nxt.get("stage").reshape(-1).long(),
+                               nxt.get("check_s").reshape(-1).float() if "check_s" in nxt.keys() else None))
     done = nxt.get("done").reshape(-1)
     n_ep = int(done.sum())
     out["episodes"] = float(n_ep)
@@ -51,6 +56,27 @@ def batch_stats(batch: TensorDictBase) -> dict[str, float]:
                 out["aes"] = aes.mean().item()
                 if succ is not None and succ.any():
                     out["aes_success"] = aes[succ.bool()].mean().item()
+    return out
+
+
+def stage_stats(stage: torch.Tensor, check_s: torch.Tensor | None) -> dict[str, float]:
+    """Which TFM stage decided the batch's steps, and what a check cost per stage.
+
+    "certified_share": of the steps that passed the endpoint check (decided by the certificate or the NLP), the
+    share the certificate decided; "stage/<s>": share of all steps per stage; "check_ms/<s>": mean check time
+    (ms) of the steps each stage decided."""
+    out: dict[str, float] = {}
+    counts = torch.bincount(stage, minlength=len(STAGE_CODES)).float()
+    for name, c in zip(STAGE_CODES, counts.tolist()):
+        out[f"stage/{name}"] = c / max(stage.numel(), 1)
+    cert, nlp = counts[STAGE_CODES.index("certificate")].item(), counts[STAGE_CODES.index("nlp")].item()
+    if cert + nlp:
+        out["certified_share"] = cert / (cert + nlp)
+    if check_s is not None:
+        for i, name in enumerate(STAGE_CODES):
+            sel = stage == i
+            if name != "none" and sel.any():
+                out[f"check_ms/{name}"] = 1e3 * check_s[sel].mean().item()
     return out
 
 
@@ -115,19 +141,23 @@ SCALARS = {
     "ppo/value_target_mean": "value_target_mean",
     "perf/learner_samples_s": "samples_s",
     "perf/learner_frames_s": "frames_s",
+    "tfm/certified_share": "certified_share",
 }
 """TensorBoard tag → key of `batch_stats` / `PPOLearner.update`; shared by deploy.serial and the learner process
 so serial and distributed runs compare tag for tag."""
 
 
 def write_scalars(writer, step: int, stats: dict) -> None:
-    """The SCALARS present in `stats`, and each "reason/<r>" share as "feasibility/<r>"."""
+    """The SCALARS present in `stats`, each "reason/<r>" share as "feasibility/<r>", and the stage shares and
+    check times as "tfm/stage/<s>" and "tfm/check_ms/<s>"."""
     for tag, key in SCALARS.items():
         if key in stats and math.isfinite(stats[key]):
             writer.add_scalar(tag, stats[key], step)
     for key, v in stats.items():
         if key.startswith("reason/"):
             writer.add_scalar(f"feasibility/{key[7:]}", v, step)
+        elif key.startswith(("stage/", "check_ms/")):
+            writer.add_scalar(f"tfm/{key}", v, step)
 
 
 def read_scalars(run_dir) -> dict:

@@ -11,7 +11,7 @@ import torch
 
 from common import protocol as P
 from common.codec import ProtocolError, packb, unpackb
-from common.transition import FeasibilityResult, Reason, TransitionRequest
+from common.transition import FeasibilityResult, Reason, Stage, TransitionRequest
 
 
 def _transition(c: int = 0) -> TransitionRequest:
@@ -135,7 +135,9 @@ def _messages():
     return [
         P.FeasibilityRequest.of(7, _transition(1), attempt=2),
         P.FeasibilityRequest.of("env3/step9", _transition(0)),
-        P.FeasibilityReply.of(7, FeasibilityResult(True, Reason.OK, 0.017, 11, "Solve_Succeeded"), "w0"),
+        P.FeasibilityReply.of(7, FeasibilityResult(True, Reason.OK, 0.017, 11, "Solve_Succeeded", Stage.NLP), "w0"),
+        P.FeasibilityReply.of(8, FeasibilityResult(True, Reason.OK, 3e-4, 0, "certificate", Stage.CERTIFICATE, 0.02),
+                              "w1"),
         P.ErrorReply(None, "malformed", "bad msgpack", "w1"),
         P.ErrorReply(3, "busy", "full", "w1"),
         P.Weights(12, {"pi.0.weight": torch.randn(8, 4), "pi.0.bias": np.zeros(8, dtype=np.float32)}),
@@ -197,9 +199,9 @@ def _req_dict(**change):
     "d, match",
     [
         ([1, 2], "message must be a map"),
-        ({"v": 1}, "unknown message type None"),
+        ({"v": P.SCHEMA_VERSION}, "unknown message type None"),
         ({"type": "nope", "v": 1}, "unknown message type 'nope'"),
-        (_req_dict(v=99), "schema version 99, this process speaks 1"),
+        (_req_dict(v=99), f"schema version 99, this process speaks {P.SCHEMA_VERSION}"),
         ({k: v for k, v in _req_dict().items() if k != "attempt"}, "missing field 'attempt'"),
         (_req_dict(extra=1), r"unknown fields \['extra'\]"),
         (_req_dict(attempt=-1), "attempt: expected int >= 0"),
@@ -212,10 +214,11 @@ def _req_dict(**change):
          "transition: stance_tripod: expected one of"),
         (_req_dict(transition={k: v for k, v in _req_dict()["transition"].items() if k != "duration"}),
          "transition: missing field 'duration'"),
-        ({"type": "feas_rep", "v": 1, "request_id": 1, "worker_id": "w",
-          "result": {"feasible": True, "reason": "great", "solve_time": 0.0, "iterations": 0, "message": ""}},
+        ({"type": "feas_rep", "v": P.SCHEMA_VERSION, "request_id": 1, "worker_id": "w",
+          "result": {"feasible": True, "reason": "great", "solve_time": 0.0, "iterations": 0, "message": "",
+                     "stage": "nlp", "margin": None}},
          "result: reason: expected one of"),
-        ({"type": "error", "v": 1, "request_id": 1, "code": "oops", "message": "", "worker_id": "w"},
+        ({"type": "error", "v": P.SCHEMA_VERSION, "request_id": 1, "code": "oops", "message": "", "worker_id": "w"},
          "code: expected one of"),
     ],
 )
@@ -234,7 +237,7 @@ def test_decode_expect_and_garbage():
 
 
 def test_rollout_consistency_is_checked_on_encode_and_decode():
-    good = _messages()[6]
+    good = next(m for m in _messages() if isinstance(m, P.RolloutBatch))
     bad_index = P.RolloutBatch(good.actor_id, 0, good.policy_version, good.frames, good.fields,
                                np.array([0, 0, 0, 1, 2]))
     with pytest.raises(ProtocolError, match=r"field_index: out of \[0, 2\)"):
@@ -243,7 +246,7 @@ def test_rollout_consistency_is_checked_on_encode_and_decode():
                            good.fields, good.field_index)
     with pytest.raises(ProtocolError, match="frames.x: leading dim must be 5"):
         P.encode(bad_T)
-    d = {"type": "rollout", "v": 1, **{k: getattr(bad_index, k) for k in good.__dataclass_fields__}}
+    d = {"type": "rollout", "v": P.SCHEMA_VERSION, **{k: getattr(bad_index, k) for k in good.__dataclass_fields__}}
     with pytest.raises(ProtocolError, match="field_index"):
         P.decode(packb(d))
     with pytest.raises(ProtocolError, match="not a message type"):

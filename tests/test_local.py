@@ -88,7 +88,8 @@ def gone(pid: int) -> bool:
 
 
 def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
-    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "256")
+    # --no-actor-certificate: every kinematically valid step travels to the pool (the workers certify it there)
+    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "256", "--no-actor-certificate")
     try:
         code = run.wait(300)
         pids = run.pids()
@@ -104,6 +105,8 @@ def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     assert [e.step for e in tags["loss/policy"]] == [64, 128, 192, 256]
     assert max(e.value for e in tags["pool/workers_alive"]) == 2
     assert max(e.value for e in tags["perf/feasibility_requests_s"]) > 0
+    assert max(e.value for e in tags["tfm/certified_share"]) > 0.5  # the workers' certificate decided most
+    assert "tfm/check_ms/certificate" in tags
     summary = json.loads((tmp_path / "run" / "local_summary.json").read_text())
     assert summary["exit_code"] == 0 and summary["learner_state"] == "done"
     assert all(c["exit_code"] == 0 for c in summary["children"].values()), summary["children"]

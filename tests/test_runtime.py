@@ -4,6 +4,7 @@ segments older than the policy-lag bound are dropped, and a segment is exactly w
 
 from __future__ import annotations
 
+import functools
 import os
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from common import protocol as P
 from common.bus import open_session
 from common.config import EnvConfig, PolicyConfig
 from common.policy import export_actor_weights, make_actor
+from common.transition import STAGE_CODES
 from feasibility_workers.tfm import TFM
 from feasibility_workers.worker import Worker
 from learner.learner import Inbox, SegmentBuffer, WeightsServer
@@ -205,15 +207,15 @@ def test_mixed_version_segment_is_judged_by_its_oldest_frame(tfm):
     assert buf.take(version=4) is None and buf.dropped_frames == 6
 
 
-def test_pool_actor_sends_only_kinematically_valid_requests(zenoh_hub, run_name, tfm):
-    """A tfm actor over the pool (an in-process worker): requests failing the endpoint check never leave the
-    actor; every remote verdict is an NLP verdict; the actor's frames count them exactly."""
+def _pool_actor_frames(zenoh_hub, run_name, tfm, certify: bool):
+    """Run a tfm actor over the pool (an in-process worker) until every verdict is in; (actor's back end, the
+    dispatcher's stats, the reason and stage codes of every frame)."""
     sent = []
     with open_session(zenoh_hub) as wbus, open_session(zenoh_hub) as abus:
         with Worker(wbus, run_name, "w0", tfm=tfm):
             with Dispatcher(abus, run_name) as d:
                 assert d.wait_for_workers(1, timeout=10)
-                feas = PoolFeasibility(d, tfm.kinematic_check)
+                feas = PoolFeasibility(d, functools.partial(tfm.pre_decide, certify=certify))
                 policy = make_actor(POLICY)
                 actor = Actor(EnvConfig(max_steps=12), "a0", policy, feas, sent.append, n_envs=4, segment=8)
                 actor.set_weights(export_actor_weights(policy, 0))
@@ -222,11 +224,31 @@ def test_pool_actor_sends_only_kinematically_valid_requests(zenoh_hub, run_name,
                     for i, result in feas.poll(0.1):
                         actor._commit(i, result)
                 st = d.stats()
-    reasons = np.concatenate([m.frames["next.reason"][:, 0] for m in sent] +
-                             [np.array([f["reason"] for f in e.frames], dtype=np.int8) for e in actor.envs])
+    frames = [(m.frames["next.reason"][:, 0], m.frames["next.stage"][:, 0]) for m in sent]
+    frames += [(np.array([f["reason"] for f in e.frames]), np.array([f["stage"] for f in e.frames]))
+               for e in actor.envs]
+    return feas, st, np.concatenate([r for r, _ in frames]), np.concatenate([s for _, s in frames])
+
+
+def test_pool_actor_sends_only_kinematically_valid_requests(zenoh_hub, run_name, tfm):
+    """--no-actor-certificate: requests failing the endpoint check never leave the actor; every other one is
+    decided on the worker (by its certificate or its NLP); the actor's frames count them exactly."""
+    feas, st, reasons, stages = _pool_actor_frames(zenoh_hub, run_name, tfm, certify=False)
     nlp = {REASON_CODES.index(r) for r in ("ok", "dynamics", "time_limit")}
-    assert feas.remote > 0 and st["delivered"] == feas.remote == sum(int(r) in nlp for r in reasons)
+    remote = np.isin(stages, [STAGE_CODES.index("certificate"), STAGE_CODES.index("nlp")])
+    assert feas.remote > 0 and st["delivered"] == feas.remote == sum(int(r) in nlp for r in reasons) == remote.sum()
     assert st["workers"]["w0"]["answered"] == feas.remote and feas.stats()["local_rejects"] > 0
+    assert (stages == STAGE_CODES.index("certificate")).any()  # the worker's certificate decided some
+
+
+def test_pool_actor_certifies_locally_and_sends_only_the_rest(zenoh_hub, run_name, tfm):
+    """The default: the actor runs the certificate too, so only requests it cannot certify travel, and every
+    certified step is accepted without a worker having seen it."""
+    feas, st, reasons, stages = _pool_actor_frames(zenoh_hub, run_name, tfm, certify=True)
+    certified = stages == STAGE_CODES.index("certificate")
+    assert certified.sum() > 0 and np.all(reasons[certified] == REASON_CODES.index("ok"))
+    assert feas.remote == st["delivered"] == int((stages == STAGE_CODES.index("nlp")).sum())
+    assert st["workers"].get("w0", {}).get("answered", 0) == feas.remote
 
 
 def test_learner_process_trains_dedupes_and_drops_stale_frames(zenoh_hub, run_name, tfm, tmp_path):

@@ -13,7 +13,7 @@ import pytest
 
 from common.config import TFMConfig
 from common.robot import TRIPODS, Hexapod, euler_to_matrix
-from common.transition import Reason, TransitionRequest
+from common.transition import Reason, Stage, TransitionRequest
 from feasibility_workers.tfm import TFM, endpoint_check, euler_rate_inverse, validate
 
 G = 9.81
@@ -23,6 +23,12 @@ G = 9.81
 @pytest.fixture(scope="module")
 def fast() -> TFM:
     return TFM(mode="fast")
+
+
+@pytest.fixture(scope="module")
+def nlp_only() -> TFM:
+    """The fast mode without the certificate stage: every kinematically valid request is solved."""
+    return TFM(tfm_cfg=TFMConfig(certificate=False), mode="fast")
 
 
 @pytest.fixture(scope="module")
@@ -118,13 +124,16 @@ def test_numpy_recheck_and_casadi_constraints_are_the_same_model(fast, robot):
 
 # ----- feasible basics ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("tripod", [0, 1])
-def test_standing_still_over_the_triangle_is_feasible(fast, robot, tripod):
+def test_standing_still_over_the_triangle_is_feasible(fast, nlp_only, robot, tripod):
     req = make_request(robot, COM, COM, tripod=tripod)
     assert support_margin(req.stance_feet, COM) > 0.05  # CoM well inside the stance triangle
     assert np.ptp(req.stance_feet[:, 2]) < 1e-12  # flat ground
-    res = fast.check(req)
-    assert res.feasible and res.reason is Reason.OK, res.message
+    res = nlp_only.check(req)
+    assert res.feasible and res.reason is Reason.OK and res.stage is Stage.NLP, res.message
     assert res.iterations > 0 and res.solve_time > 0
+    res = fast.check(req)  # certificate first: no solve, a witness with room to spare
+    assert res.feasible and res.stage is Stage.CERTIFICATE and res.iterations == 0, res.message
+    assert res.margin > 0.01
 
 
 def test_kinematic_check_is_the_endpoint_baseline(fast, robot):
@@ -226,7 +235,7 @@ def test_com_outside_the_support_triangle_at_rest_is_dynamics(fast, reference, r
 
 @pytest.mark.parametrize("cap", [{"max_cpu_time": 1e-5}, {"max_wall_time": 1e-5}])
 def test_time_limit_is_its_own_reason(robot, cap):
-    tiny = TFM(tfm_cfg=TFMConfig(**cap))
+    tiny = TFM(tfm_cfg=TFMConfig(certificate=False, **cap))
     res = tiny.check(forward_move(robot, 0.01, 0.5))
     assert (res.feasible, res.reason) == (False, Reason.TIME_LIMIT)
 
@@ -294,10 +303,12 @@ def _euler_rate_matrix(theta):
                      [0, -np.sin(phi), np.cos(phi) * np.cos(th)]])
 
 
-def test_feasible_trajectory_satisfies_dynamics_and_friction(fast, robot):
+@pytest.mark.parametrize("stage", [Stage.CERTIFICATE, Stage.NLP])
+def test_feasible_trajectory_satisfies_dynamics_and_friction(fast, nlp_only, robot, stage):
+    """The attached trajectory, the witness's or the solver's, obeys the physics written out again here."""
     req = make_request(robot, COM, COM + [0.015, -0.01, 0.005], euler1=(0.04, 0.03, -0.1), tripod=1, duration=0.3)
-    res = fast.check(req, with_trajectory=True)
-    assert res.feasible, res.message
+    res = (fast if stage is Stage.CERTIFICATE else nlp_only).check(req, with_trajectory=True)
+    assert res.feasible and res.stage is stage, res.message
     tr = res.trajectory
     t, x, f = tr["t"], tr["x"], tr["f"]
     n = fast.cfg.n_intervals
@@ -330,11 +341,11 @@ def test_feasible_trajectory_satisfies_dynamics_and_friction(fast, robot):
         assert np.all(np.abs(robot.box_coords(legs, req.stance_feet, x[k, :3], x[k, 6:9])) <= 1 + tol)
 
 
-def test_classification_rejects_unconverged_and_unverified_points(fast, robot, monkeypatch):
+def test_classification_rejects_unconverged_and_unverified_points(nlp_only, robot, monkeypatch):
     """The rule reads return_status exactly and re-checks the point: an "acceptable" exit, or a success whose
     point fails the numpy re-check, is DYNAMICS."""
     req = forward_move(robot, 0.01, 0.5)
-    real_stats = fast._solver.stats
+    real_stats = nlp_only._solver.stats
 
     class Wrapped:
         def __init__(self, status):
@@ -346,16 +357,16 @@ def test_classification_rejects_unconverged_and_unverified_points(fast, robot, m
         def stats(self):
             return real_stats() | {"return_status": self.status}
 
-    solver = fast._solver
+    solver = nlp_only._solver
     try:
-        fast._solver = Wrapped("Solved_To_Acceptable_Level")
-        assert fast.check(req).reason is Reason.DYNAMICS
-        fast._solver = Wrapped("Solve_Succeeded")
-        assert fast.check(req).feasible
-        monkeypatch.setattr(fast, "constraint_violation", lambda *a, **k: 10 * fast.cfg.check_tol)
-        assert fast.check(req).reason is Reason.DYNAMICS
+        nlp_only._solver = Wrapped("Solved_To_Acceptable_Level")
+        assert nlp_only.check(req).reason is Reason.DYNAMICS
+        nlp_only._solver = Wrapped("Solve_Succeeded")
+        assert nlp_only.check(req).feasible
+        monkeypatch.setattr(nlp_only, "constraint_violation", lambda *a, **k: 10 * nlp_only.cfg.check_tol)
+        assert nlp_only.check(req).reason is Reason.DYNAMICS
     finally:
-        fast._solver = solver
+        nlp_only._solver = solver
 
 
 # ----- fast vs reference near the boundary -------------------------------------------------------------------
