@@ -1,15 +1,21 @@
 """The whole training pipeline, measured in one run (`python -m bench.pipeline`, ~5 min with the defaults).
 
-1. The feasibility pool alone (bench.pool's replay of MDP-recorded requests from the router's own session, no
-   learner competing): pool_w1_req_s, pool_w2_req_s, each the median of --pool-rounds rounds that alternate 1 and 2
-   workers (ratio_pool_w2_w1 is the ratio of the two medians; pool_rounds_ratio each round's w2/w1).
+1. The feasibility pool alone (bench.pool's replay, from the router's own session with no learner competing, of
+   the requests that still need the NLP: `bench.requests.nlp_requests`): pool_w1_req_s, pool_w2_req_s, each the
+   median of --pool-rounds rounds that alternate 1 and 2 workers (ratio_pool_w2_w1 is the ratio of the two
+   medians; pool_rounds_ratio each round's w2/w1).
 2. deploy.serial (one process: envs + in-process TFM + PPO) for --steps env steps: serial_steps_s.
 3. deploy.local with 1 and 2 workers (router in the launcher, learner, --actors actors) for the same steps and
    PPO settings: local_w1_steps_s, local_w2_steps_s; from the w2 run, busy_fraction_w2 (share of the workers'
    wall time spent serving requests, from their metrics) and cpu_share (CPU seconds per role from
    /proc/<pid>/stat; "router" is the launcher process, which runs the router). Busy fraction is wall time per
    request (decode + TFM + reply) over wall time: a worker waiting for a core counts as busy, so compare it with
-   worker_cpu_fraction_w2 (CPU seconds per worker per second).
+   worker_cpu_fraction_w2 (CPU seconds per worker per second). Certificate on and run by the actors (the
+   defaults).
+4. deploy.local with 2 workers and --no-certificate (every valid step solved, as before the certificate):
+   local_w2_nocert_steps_s, and ratio_cert_nocert = local_w2_steps_s / local_w2_nocert_steps_s; with
+   --no-actor-certificate (the workers certify): local_w2_workercert_steps_s. steps_1m_h: hours for 1M env
+   steps at local_w2_steps_s.
 
 Every steps/s is steady-state *training* throughput: env steps trained on between the first and the last PPO
 update divided by the time between them (from TensorBoard event times for serial, from the learner for local),
@@ -30,7 +36,8 @@ import sys
 import tempfile
 import time
 
-from bench.pool import _machine_busy, bench as pool_bench, record_requests
+from bench.pool import _machine_busy, bench as pool_bench
+from bench.requests import nlp_requests
 from common.bus import free_endpoint, router
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -80,7 +87,7 @@ def _event_rate(run_dir: str, tag: str = "loss/policy") -> float:
 def measure_pool(n_requests: int, concurrency: int, rounds: int) -> dict:
     """The pool alone, 1 and 2 workers alternately for `rounds` rounds (this machine is shared and noisy); each
     pool size's median round is reported, all rounds are kept."""
-    requests = record_requests(n_requests)
+    requests = nlp_requests(n_requests)
     endpoint = free_endpoint()
     runs: dict[int, list[dict]] = {1: [], 2: []}
     with router(endpoint) as hub:
@@ -105,15 +112,15 @@ def measure_serial(a, tmp: str) -> dict:
     return {"steps_s": rate, "wall_s": wall, "other_load_cores": other}
 
 
-def measure_local(a, tmp: str, workers: int) -> dict:
-    name = f"local_w{workers}"
+def measure_local(a, tmp: str, workers: int, *flags: str, tag: str = "") -> dict:
+    name = f"local_w{workers}{tag}"
     cmd = ["deploy.local", "--feasibility", "tfm", "--env", a.env, "--actors", str(a.actors), "--workers",
            str(workers), "--envs-per-actor", str(a.envs), "--total-steps", str(a.steps), "--frames-per-batch",
-           str(a.frames_per_batch), "--logdir", tmp, "--name", name, "--quiet", "--set", *a.set]
+           str(a.frames_per_batch), "--logdir", tmp, "--name", name, "--quiet", *flags, "--set", *a.set]
     wall, other = _run(cmd, timeout=1200)
     s = json.load(open(os.path.join(tmp, name, "local_summary.json")))
     st = s["steady"]
-    print(f"[pipeline] local w{workers}: {st['train_steps_s']:.1f} steps/s, workers busy "
+    print(f"[pipeline] local w{workers}{tag}: {st['train_steps_s']:.1f} steps/s, workers busy "
           f"{st['busy_fraction']:.2f}, cores {json.dumps({k: round(v, 2) for k, v in st['cores'].items()})}",
           flush=True)
     nlp = [sum(v) for v in zip(*(_values(os.path.join(tmp, name), f"feasibility/{r}")
@@ -130,7 +137,7 @@ def main(argv=None) -> int:
     p.add_argument("--actors", type=int, default=1, help="actor processes of the local runs")
     p.add_argument("--envs", type=int, default=8, help="envs per actor (and of the serial run)")
     p.add_argument("--env", default="E1", help="terrain of the serial and local runs (default %(default)s)")
-    p.add_argument("--pool-requests", type=int, default=400, help="recorded requests per pool round")
+    p.add_argument("--pool-requests", type=int, default=400, help="requests (that need the NLP) per pool round")
     p.add_argument("--concurrency", type=int, default=16, help="requests outstanding in the pool replay")
     p.add_argument("--pool-rounds", type=int, default=3, help="alternating 1- and 2-worker pool measurements")
     p.add_argument("--serial-threads", type=int, default=1,
@@ -143,11 +150,20 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_pipeline_") as tmp:
         serial = measure_serial(a, tmp)
         local = {m: measure_local(a, tmp, m) for m in (1, 2)}
+        nocert = measure_local(a, tmp, 2, "--no-certificate", tag="_nocert")
+        workercert = measure_local(a, tmp, 2, "--no-actor-certificate", tag="_workercert")
     w1, w2 = local[1], local[2]
     out = {
         "pool_w1_req_s": round(pool[1]["req_s"], 1), "pool_w2_req_s": round(pool[2]["req_s"], 1),
         "serial_steps_s": round(serial["steps_s"], 1),
         "local_w1_steps_s": round(w1["steps_s"], 1), "local_w2_steps_s": round(w2["steps_s"], 1),
+        "local_w2_nocert_steps_s": round(nocert["steps_s"], 1),
+        "local_w2_workercert_steps_s": round(workercert["steps_s"], 1),
+        "ratio_cert_nocert": round(w2["steps_s"] / nocert["steps_s"], 3),
+        "steps_1m_h": round(1e6 / w2["steps_s"] / 3600, 2),
+        "nlp_share_nocert": round(nocert["nlp_share"], 3),
+        "cpu_share_nocert": {k: round(v, 3) for k, v in nocert["cpu_share"].items()},
+        "cores_nocert": {k: round(v, 3) for k, v in nocert["cores"].items()},
         "busy_fraction_w2": round(w2["busy_fraction"], 3),
         "cpu_share": {k: round(v, 3) for k, v in w2["cpu_share"].items()},
         "cores_w2": {k: round(v, 3) for k, v in w2["cores"].items()},
@@ -167,7 +183,9 @@ def main(argv=None) -> int:
                              "pool_w2": round(pool[2]["other_load_cores"], 2),
                              "serial": round(serial["other_load_cores"], 2),
                              "local_w1": round(w1["other_load_cores"], 2),
-                             "local_w2": round(w2["other_load_cores"], 2)},
+                             "local_w2": round(w2["other_load_cores"], 2),
+                             "local_w2_nocert": round(nocert["other_load_cores"], 2),
+                             "local_w2_workercert": round(workercert["other_load_cores"], 2)},
         "settings": {"steps": a.steps, "frames_per_batch": a.frames_per_batch, "actors": a.actors, "envs": a.envs,
                      "env": a.env, "set": a.set, "serial_threads": a.serial_threads,
                      "pool_requests": a.pool_requests, "concurrency": a.concurrency, "pool_rounds": a.pool_rounds},

@@ -3,11 +3,11 @@
     python -m bench.pool --workers 1 2 --requests 400
 
 Starts a router in this process and M `python -m feasibility_workers.worker` subprocesses, replays one fixed
-set of recorded requests through the `Dispatcher` with `--concurrency` requests outstanding, and reports
-requests per second for each M and the ratio to M = 1. The last line is JSON. The requests are recorded at the
-start from the pile MDP (`record_requests`: what actors send, proposals on E1–E3 that pass the endpoint check;
-~13 ms per solve); `--synthetic` replays `make_requests` instead (feet at their box centres on flat ground,
-~10.5 ms).
+set of requests through the `Dispatcher` with `--concurrency` requests outstanding, and reports requests per
+second for each M and the ratio to M = 1. The last line is JSON. By default the requests are those that still
+need the NLP once the certificate runs (`bench.requests.nlp_requests`: hard requests the certificate cannot
+decide, each a solve on the worker); `--source recorded` replays what the pile MDP proposes (nearly all
+certified, so it measures the bus more than the solver), `--source synthetic` the flat-ground `make_requests`.
 
 The load generator is the router: its `Dispatcher` runs on the router's own session, so a request crosses one
 link each way (generator → worker), as cheap as Zenoh gets. `--via-router` instead gives the generator a client
@@ -30,7 +30,7 @@ from contextlib import nullcontext
 
 import numpy as np
 
-from bench.requests import hard_requests, make_requests, record_requests  # noqa: F401 (re-exported)
+from bench.requests import make_requests, nlp_requests, record_requests
 from common.bus import Bus, free_endpoint, open_session, router
 from common.transition import TransitionRequest
 
@@ -146,9 +146,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="pool sizes to measure")
     ap.add_argument("--requests", type=int, default=400, help="requests per measurement")
     ap.add_argument("--concurrency", type=int, default=16, help="requests outstanding (like envs in flight)")
-    ap.add_argument("--synthetic", action="store_true", help="replay make_requests, not MDP-recorded requests")
-    ap.add_argument("--scale", type=float, default=0.012, help="CoM perturbation (m) of --synthetic requests")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the recorded (or synthetic) requests")
+    ap.add_argument("--source", default="nlp", choices=["nlp", "recorded", "synthetic"],
+                    help="requests replayed: nlp (default): hard requests the certificate cannot decide, so every "
+                         "one costs a solve; recorded: MDP proposals passing the endpoint check (nearly all "
+                         "certified on the worker); synthetic: make_requests")
+    ap.add_argument("--scale", type=float, default=0.012, help="CoM perturbation (m) of synthetic requests")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the request set")
     ap.add_argument("--repeat", type=int, default=1, help="replays per pool size; the fastest is reported")
     ap.add_argument("--serial", action="store_true", help="also measure the in-process TFM rate")
     ap.add_argument("--via-router", action="store_true",
@@ -156,8 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--router-process", action="store_true",
                     help="run the router as a subprocess (python -m common.bus); implies --via-router")
     args = ap.parse_args(argv)
-    requests = (make_requests(args.requests, seed=args.seed, scale=args.scale) if args.synthetic
-                else record_requests(args.requests, seed=args.seed))
+    make = {"nlp": nlp_requests, "recorded": record_requests,
+            "synthetic": lambda n, seed: make_requests(n, seed=seed, scale=args.scale)}[args.source]
+    requests = make(args.requests, seed=args.seed)
     endpoint = free_endpoint()
     rows = {}
     hub = _router_process(endpoint) if args.router_process else router(endpoint)
@@ -176,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
                "ratio": {m: round(r["req_s"] / base, 3) for m, r in rows.items()},
                "requests": args.requests, "concurrency": args.concurrency,
                "reasons": rows[max(rows)]["reasons"], "via_router": bool(args.via_router or args.router_process),
-               "requests_source": "synthetic" if args.synthetic else "recorded",
+               "requests_source": args.source,
                "bench_cpu_ms_per_req": {m: round(r["bench_cpu_ms_per_req"], 3) for m, r in rows.items()},
                "worker_cpu_ms_per_req": {m: round(r["worker_cpu_ms_per_req"], 3) for m, r in rows.items()},
                "other_load_cores": {m: round(r["other_load_cores"], 2) for m, r in rows.items()},

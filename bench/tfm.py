@@ -2,10 +2,16 @@
 
     python -m bench.tfm --n 300 --seed 0
 
-Walks PileMDP episodes on E1, E2 and E3 (600 piles) with seeded random actions, times `TFM.check` (fast mode)
-on every proposed transition, re-decides each with the reference mode, and commits the fast verdict so the
-walk moves on after feasible steps (states are not all initial). Prints a human summary and, on the last line,
-one JSON object.
+Walks PileMDP episodes on E1, E2 and E3 (600 piles) with seeded random actions, times `TFM.check` (fast mode,
+certificate first) on every proposed transition, re-decides each with the reference mode, and commits the fast
+verdict so the walk moves on after feasible steps (states are not all initial). On the requests that pass the
+endpoint check it also times, side by side in the same run, the certificate alone (`TFM.witness`) and the NLP
+alone (the fast mode with the certificate off). Prints a human summary and, on the last line, one JSON object:
+`cert_share` (share of endpoint-passing requests the certificate decides), `cert_median_ms`, `check_median_ms`
+(the whole certificate-first check), `nlp_median_ms` (the NLP alone), `speedup` = nlp / check, `false_feasible`
+and `agreement` against the reference mode. `--hard N` adds the same figures on N requests of
+`bench.requests.hard_requests` (short steps, CoM at the box limits, large attitude changes, μ cycled through the
+configured value, 0.2 and 0.1) under "hard".
 
 Action distribution. Uniform actions in (−1, 1)⁸ almost never pass the endpoint boxes (a full-scale action moves
 the CoM further than the stance boxes' radial half-size allows, and a uniform selector often picks a pile outside
@@ -29,7 +35,8 @@ import numpy as np  # noqa: E402
 
 from actors.mdp import PileMDP  # noqa: E402
 from common.config import EnvConfig, RobotConfig  # noqa: E402
-from common.transition import Reason  # noqa: E402
+from common.config import TFMConfig  # noqa: E402
+from common.transition import FeasibilityResult, Reason, Stage  # noqa: E402
 from feasibility_workers.tfm import TFM  # noqa: E402
 
 KINDS = ("E1", "E2", "E3")
@@ -71,7 +78,27 @@ def draw_action(rng: np.random.Generator, mdp: PileMDP, state, min_amplitude: fl
     return action
 
 
-def walk(kind: str, n: int, seed: int, fast: TFM, reference: TFM, args) -> list[dict]:
+def timed(fn, *args, **kwargs):
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, (time.perf_counter() - t0) * 1e3
+
+
+def measure(req, fast: TFM, nlp_only: TFM, reference: TFM, mu=None) -> dict:
+    """One request: the certificate-first check, and for endpoint-passing requests the certificate alone and the
+    NLP alone; the reference verdict."""
+    res, ms = timed(fast.check, req, mu=mu)
+    row = {"ms": ms, "reason": res.reason, "stage": res.stage, "feasible": res.feasible,
+           "iterations": res.iterations, "ref_feasible": reference.check(req, mu=mu).feasible,
+           "duration": req.duration}
+    if res.stage in (Stage.CERTIFICATE, Stage.NLP):
+        row["cert_ms"] = timed(fast.witness, req, mu)[1]
+        nlp, row["nlp_ms"] = timed(nlp_only.check, req, mu=mu)
+        row["nlp_feasible"] = nlp.feasible
+    return row
+
+
+def walk(kind: str, n: int, seed: int, fast: TFM, nlp_only: TFM, reference: TFM, args) -> list[dict]:
     """n checked transitions on terrain `kind`; episodes restart on success, truncation or leaving the field."""
     robot_cfg = RobotConfig() if args.duration is None else RobotConfig(step_duration=args.duration)
     mdp = PileMDP(EnvConfig(kind=kind, n_piles=600, robot=robot_cfg))
@@ -84,15 +111,9 @@ def walk(kind: str, n: int, seed: int, fast: TFM, reference: TFM, args) -> list[
         if prop.request is None:  # the CoM left the field: nothing to check
             state = mdp.reset(int(rng.integers(2**31)))
             continue
-        t0 = time.perf_counter()
-        res = fast.check(prop.request)
-        wall = time.perf_counter() - t0
-        ref = reference.check(prop.request)
-        rows.append({
-            "kind": kind, "ms": wall * 1e3, "reason": res.reason, "feasible": res.feasible,
-            "iterations": res.iterations, "ref_feasible": ref.feasible, "ref_reason": ref.reason,
-            "step": state.step, "duration": prop.request.duration,
-        })  # fmt: skip
+        row = measure(prop.request, fast, nlp_only, reference)
+        rows.append({"kind": kind, "step": state.step, **row})
+        res = FeasibilityResult(row["feasible"], row["reason"])
         step = mdp.commit(state, prop, res)
         state = step.state
         if step.terminated or step.truncated:
@@ -106,22 +127,36 @@ def percentile(values, q) -> float:
 
 def summarise(rows: list[dict], build_s: float) -> dict:
     ms = np.array([r["ms"] for r in rows])
-    nlp = np.array([r["reason"] in (Reason.OK, Reason.DYNAMICS, Reason.TIME_LIMIT) for r in rows])  # reached the NLP
+    valid = np.array(["nlp_ms" in r for r in rows])  # passed the endpoint check: certificate or NLP decides
+    cert = np.array([r["stage"] is Stage.CERTIFICATE for r in rows])
+    nlp = valid & ~cert  # the NLP decided
     feas = np.array([r["feasible"] for r in rows])
     ref = np.array([r["ref_feasible"] for r in rows])
-    pre = ~nlp
+    nlp_ms = np.array([r.get("nlp_ms", np.nan) for r in rows])
+    nlp_feas = np.array([r.get("nlp_feasible", False) for r in rows])
+    cert_ms = np.array([r.get("cert_ms", np.nan) for r in rows])
+    pre = ~valid
+    check_median = percentile(ms[valid], 50)
     return {
         "n": len(rows),
         "median_ms": float(np.median(ms)),
         "p95_ms": percentile(ms, 95),
+        "valid_n": int(valid.sum()),
+        "cert_share": float(cert.sum() / max(valid.sum(), 1)),
+        "cert_median_ms": percentile(cert_ms[valid], 50),
+        "check_median_ms": check_median,
+        "check_p95_ms": percentile(ms[valid], 95),
+        "nlp_median_ms": percentile(nlp_ms[valid], 50),
+        "nlp_p95_ms": percentile(nlp_ms[valid], 95),
+        "speedup": percentile(nlp_ms[valid], 50) / check_median if valid.any() else float("nan"),
         "nlp_n": int(nlp.sum()),
-        "nlp_median_ms": percentile(ms[nlp], 50),
-        "nlp_p95_ms": percentile(ms[nlp], 95),
-        "nlp_feasible_median_ms": percentile(ms[nlp & feas], 50),
-        "nlp_infeasible_median_ms": percentile(ms[nlp & ~feas], 50),
+        "nlp_decided_median_ms": percentile(ms[nlp], 50),
+        "nlp_feasible_median_ms": percentile(nlp_ms[valid & nlp_feas], 50),
+        "nlp_infeasible_median_ms": percentile(nlp_ms[valid & ~nlp_feas], 50),
         "pre_check_median_ms": percentile(ms[pre], 50),
         "pre_check_share": float(pre.mean()),
-        "nlp_reject_share": float((nlp & ~feas).sum() / max(nlp.sum(), 1)),
+        "nlp_reject_share": float((valid & ~nlp_feas).sum() / max(valid.sum(), 1)),
+        "cert_nlp_disagree": int(np.sum(valid & (feas != nlp_feas))),
         "time_limit": int(sum(r["reason"] is Reason.TIME_LIMIT for r in rows)),
         "feasible_share": float(feas.mean()),
         "agreement": float(np.mean(feas == ref)),
@@ -134,23 +169,25 @@ def summarise(rows: list[dict], build_s: float) -> dict:
     }
 
 
-def print_human(rows: list[dict], s: dict) -> None:
-    print(f"TFM fast mode on {s['n']} MDP transitions (E1/E2/E3, 600 piles, T = {s['duration_s']} s); "
-          "reference mode re-decides each.")
-    for kind in KINDS:
-        sub = [r for r in rows if r["kind"] == kind]
+def print_human(rows: list[dict], s: dict, title: str) -> None:
+    print(f"{title}: {s['n']} requests; reference mode re-decides each.")
+    for kind in dict.fromkeys(r["kind"] for r in rows):
         counts: dict[str, int] = {}
-        for r in sub:
-            counts[r["reason"].value] = counts.get(r["reason"].value, 0) + 1
-        print(f"  {kind}: {len(sub)} checks, reasons {dict(sorted(counts.items()))}")
+        for r in rows:
+            if r["kind"] == kind:
+                counts[r["reason"].value] = counts.get(r["reason"].value, 0) + 1
+        print(f"  {kind}: {sum(counts.values())} checks, reasons {dict(sorted(counts.items()))}")
     print(f"  all checks: median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms")
     print(f"  endpoint check resolved {100 * s['pre_check_share']:.1f} % (median {s['pre_check_median_ms']:.3f} ms)")
-    print(f"  NLP reached {s['nlp_n']}: median {s['nlp_median_ms']:.1f} ms, p95 {s['nlp_p95_ms']:.1f} ms "
+    print(f"  {s['valid_n']} passed it: the certificate decided {100 * s['cert_share']:.1f} % "
+          f"(certificate alone {s['cert_median_ms']:.3f} ms median); whole check median {s['check_median_ms']:.2f} ms, "
+          f"p95 {s['check_p95_ms']:.2f} ms")
+    print(f"  the NLP alone on the same requests: median {s['nlp_median_ms']:.1f} ms, p95 {s['nlp_p95_ms']:.1f} ms "
           f"(feasible {s['nlp_feasible_median_ms']:.1f} ms, infeasible {s['nlp_infeasible_median_ms']:.1f} ms); "
-          f"rejected {100 * s['nlp_reject_share']:.1f} % of the kinematically valid, {s['time_limit']} by time limit")
-    print(f"  vs reference: agreement {100 * s['agreement']:.1f} % (NLP cases {100 * s['nlp_agreement']:.1f} %), "
+          f"speedup {s['speedup']:.1f}x; it rejects {100 * s['nlp_reject_share']:.1f} % of them, "
+          f"{s['time_limit']} by time limit; certificate-first vs NLP alone disagree on {s['cert_nlp_disagree']}")
+    print(f"  vs reference: agreement {100 * s['agreement']:.1f} % (NLP-decided {100 * s['nlp_agreement']:.1f} %), "
           f"false feasible {s['false_feasible']}, false infeasible {s['false_infeasible']}")
-    print(f"  build {s['build_s']:.2f} s; mean episode step of the checked states {s['mean_state_step']:.1f}")
 
 
 def main(argv=None) -> dict:
@@ -164,16 +201,35 @@ def main(argv=None) -> dict:
                     help="probability per swing leg of choosing a candidate pile inside its box")
     ap.add_argument("--duration", type=float, default=None,
                     help="step duration T (s) proposed by the MDP; default RobotConfig.step_duration")
+    ap.add_argument("--hard", type=int, default=0,
+                    help="also measure N requests of bench.requests.hard_requests (reported under \"hard\")")
     args = ap.parse_args(argv)
     fast = TFM(mode="fast")
+    nlp_only = TFM(tfm_cfg=TFMConfig(certificate=False))
     reference = TFM(mode="reference")
     rows = []
     for i, kind in enumerate(KINDS):
-        rows += walk(kind, args.n // len(KINDS) + (i < args.n % len(KINDS)), args.seed, fast, reference, args)
+        rows += walk(kind, args.n // len(KINDS) + (i < args.n % len(KINDS)), args.seed, fast, nlp_only, reference,
+                     args)
     s = summarise(rows, fast.build_s)
-    print_human(rows, s)
-    print(json.dumps({k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in s.items()}))
+    print_human(rows, s, f"TFM fast mode on MDP transitions (E1/E2/E3, 600 piles, T = {s['duration_s']} s)")
+    if args.hard:
+        from bench.requests import hard_requests
+
+        mus = (None, 0.2, 0.1)
+        hard = [{"kind": "hard", "step": 0, **measure(r, fast, nlp_only, reference, mus[i % 3])}
+                for i, r in enumerate(hard_requests(args.hard, seed=args.seed))]
+        s["hard"] = summarise(hard, fast.build_s)
+        print_human(hard, s["hard"], "hard set (bench.requests.hard_requests, T in [0.03, 0.3] s, mu cycled)")
+    print(f"  build {s['build_s']:.2f} s (certificate included); mean episode step of the checked states "
+          f"{s['mean_state_step']:.1f}")
+    print(json.dumps(_finite(s)))
     return s
+
+
+def _finite(d: dict) -> dict:
+    return {k: _finite(v) if isinstance(v, dict) else (None if isinstance(v, float) and not np.isfinite(v) else v)
+            for k, v in d.items()}
 
 
 if __name__ == "__main__":
