@@ -89,6 +89,10 @@ class LocalFeasibility:
         self._done.append((rid, self.check(request)))
 
     def poll(self, timeout: float = 0.0) -> list:
+        """What `submit` decided; with nothing decided, waits `timeout` s (the caller is idle: a throttled
+        actor waiting for weights must not spin)."""
+        if not self._done and timeout > 0:
+            time.sleep(timeout)
         out, self._done = self._done, []
         return out
 
@@ -122,7 +126,7 @@ class PoolFeasibility:
             self._local.submitted += 1
 
     def poll(self, timeout: float = 0.0) -> list:
-        local = self._local.poll()
+        local = self._local.poll()  # no wait: the dispatcher's poll below does the waiting
         return local + self.dispatcher.poll(0.0 if local else timeout)
 
     @property

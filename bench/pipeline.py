@@ -10,7 +10,9 @@
    wall time spent serving requests, from their metrics) and cpu_share (CPU seconds per role from
    /proc/<pid>/stat; "router" is the launcher process, which runs the router). Busy fraction is wall time per
    request (decode + TFM + reply) over wall time: a worker waiting for a core counts as busy, so compare it with
-   worker_cpu_fraction_w2 (CPU seconds per worker per second). Certificate on and run by the actors (the
+   worker_cpu_fraction_w2 (CPU seconds per worker per second). valid_share_w2: share of steps passing the
+   endpoint check; certified_share_w2: share of those the certificate decided; nlp_share_*: share of all steps
+   the NLP decided (TensorBoard's tfm/stage/nlp). Certificate on and run by the actors (the
    defaults).
 4. deploy.local with 2 workers and --no-certificate (every valid step solved, as before the certificate):
    local_w2_nocert_steps_s, and ratio_cert_nocert = local_w2_steps_s / local_w2_nocert_steps_s; with
@@ -123,10 +125,13 @@ def measure_local(a, tmp: str, workers: int, *flags: str, tag: str = "") -> dict
     print(f"[pipeline] local w{workers}{tag}: {st['train_steps_s']:.1f} steps/s, workers busy "
           f"{st['busy_fraction']:.2f}, cores {json.dumps({k: round(v, 2) for k, v in st['cores'].items()})}",
           flush=True)
-    nlp = [sum(v) for v in zip(*(_values(os.path.join(tmp, name), f"feasibility/{r}")
-                                 for r in ("ok", "dynamics", "time_limit")))]
+    run_dir = os.path.join(tmp, name)
+    valid = [sum(v) for v in zip(*(_values(run_dir, f"feasibility/{r}") for r in ("ok", "dynamics", "time_limit")))]
+    nlp, cert = _values(run_dir, "tfm/stage/nlp"), _values(run_dir, "tfm/certified_share")
     return {"steps_s": st["train_steps_s"], "busy_fraction": st["busy_fraction"], "cpu_s": st["cpu_s"],
-            "cores": st["cores"], "cpu_share": st["cpu_share"], "wall_s": wall, "nlp_share": sum(nlp) / len(nlp),
+            "cores": st["cores"], "cpu_share": st["cpu_share"], "wall_s": wall,
+            "valid_share": sum(valid) / len(valid), "nlp_share": sum(nlp) / max(len(nlp), 1),
+            "certified_share": sum(cert) / max(len(cert), 1),
             "dropped_lag": s["learner"].get("dropped_lag"), "other_load_cores": other}
 
 
@@ -162,6 +167,8 @@ def main(argv=None) -> int:
         "ratio_cert_nocert": round(w2["steps_s"] / nocert["steps_s"], 3),
         "steps_1m_h": round(1e6 / w2["steps_s"] / 3600, 2),
         "nlp_share_nocert": round(nocert["nlp_share"], 3),
+        "certified_share_w2": round(w2["certified_share"], 4),
+        "valid_share_w2": round(w2["valid_share"], 3),
         "cpu_share_nocert": {k: round(v, 3) for k, v in nocert["cpu_share"].items()},
         "cores_nocert": {k: round(v, 3) for k, v in nocert["cores"].items()},
         "busy_fraction_w2": round(w2["busy_fraction"], 3),

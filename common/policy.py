@@ -78,9 +78,11 @@ class GATLayer(nn.Module):
         nn.init.xavier_uniform_(self.att_dst)
         nn.init.xavier_uniform_(self.att_src)
 
-    def forward(self, h: torch.Tensor, gidx: torch.Tensor, nbr_valid: torch.Tensor) -> torch.Tensor:
+    def forward(self, h: torch.Tensor, gidx: torch.Tensor, nbr_valid: torch.Tensor, full: bool = False
+                ) -> torch.Tensor:
         """h (U, P, F) node features; gidx (U·P·M,) flat neighbour rows into h.view(U·P, F) (each node's M
-        neighbours, self first); nbr_valid (U, P, M) bool. Returns the pre-activation output (U, P, D).
+        neighbours, self first); nbr_valid (U, P, M) bool; full: every entry of nbr_valid is True (skips the
+        mask). Returns the pre-activation output (U, P, D).
 
         Computed in the input space, which is exact because everything is linear in W^k h_j:
         a^T W^k h_j = (W^k^T a) · h_j and (1/K) Σ_k Σ_j α_ij^k W^k h_j = (1/K) Σ_k W^k (Σ_j α_ij^k h_j).
@@ -96,7 +98,8 @@ class GATLayer(nn.Module):
         s_j = s_src.reshape(U * P, H).index_select(0, gidx).view(U, P, M, H)
         e = s_dst.unsqueeze(2) + s_j
         e = torch.maximum(e, self.negative_slope * e)  # LeakyReLU (slope < 1), eq. (15)
-        e = e.masked_fill(~nbr_valid.unsqueeze(-1), float("-inf"))
+        if not full:  # padded fields: no attention to padding (a full field has nothing to mask)
+            e = e.masked_fill(~nbr_valid.unsqueeze(-1), float("-inf"))
         alpha = torch.softmax(e, dim=2)  # eq. (14), over the neighbourhood
         h_j = h.reshape(U * P, F_in).index_select(0, gidx).view(U, P, M, F_in)
         agg = alpha.transpose(-1, -2) @ h_j  # (U, P, H, F): Σ_j α_ij^k h_j
@@ -166,9 +169,11 @@ class FieldEncoder(nn.Module):
         nbr_valid[..., 0] = True  # self always: a padded node's softmax stays finite (its output is zeroed below)
         m = mask.unsqueeze(-1)
         zero = piles.new_zeros(())
-        h = torch.where(m, piles, zero)  # `where`, not a product: even NaN padding cannot leak
+        full = bool(mask.all())  # no padding (Np = max_piles): the masking below would change nothing
+        h = piles if full else torch.where(m, piles, zero)  # `where`, not a product: NaN padding cannot leak
         for layer in self.layers:
-            h = torch.where(m, F.elu(layer(h, gidx, nbr_valid)), zero)
+            h = F.elu(layer(h, gidx, nbr_valid, full))
+            h = h if full else torch.where(m, h, zero)
         return h
 
     def forward(self, piles, pile_mask, knn, field_id, local_idx, local_rel):

@@ -13,6 +13,7 @@ into leg i's frame is R_Z(-α_i), which is what we use.
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 
@@ -29,8 +30,8 @@ def rot_z(a: float) -> np.ndarray:
 
 def euler_to_matrix(euler) -> np.ndarray:
     """Body→world rotation R = R_z(yaw) R_y(pitch) R_x(roll) for euler = (roll, pitch, yaw)."""
-    r, p, y = euler
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    r, p, y = (float(v) for v in euler)  # scalar math: several times faster than numpy on 3 numbers
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
     return np.array(
         [
             [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
@@ -68,6 +69,9 @@ class Hexapod:
         center_leg, self.box_half = _kinematic_box(c)
         self.box_center_leg = center_leg
         self.box_center = self.hip_position + np.einsum("iba,b->ia", self.leg_rot, center_leg)
+        # box_coords as one affine map per leg of the body-frame foot: (leg_rot b − leg_rot c) / half
+        self._box_lin = self.leg_rot / self.box_half[None, :, None]  # (6, 3, 3), rows scaled
+        self._box_off = np.einsum("kab,kb->ka", self._box_lin, self.box_center)  # (6, 3)
 
     # ----- single-leg kinematics -------------------------------------------------------------------------------
     def fk_leg(self, q) -> np.ndarray:
@@ -101,9 +105,7 @@ class Hexapod:
         legs = np.asarray(legs)
         r_wb = euler_to_matrix(euler)
         body = (np.asarray(feet_world, dtype=float) - np.asarray(com, dtype=float)) @ r_wb  # R^T (p - r)
-        rel = body - self.box_center[legs]
-        local = np.einsum("kab,kb->ka", self.leg_rot[legs], rel)
-        return local / self.box_half
+        return np.einsum("kab,kb->ka", self._box_lin[legs], body) - self._box_off[legs]
 
     def in_box(self, leg: int, foot_world, com, euler) -> bool:
         """Eq. (7) for one leg."""
