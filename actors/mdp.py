@@ -222,11 +222,11 @@ class PileMDP:
             idx = np.argpartition(d, k - 1, axis=1)[:, :k]
         else:
             idx = np.tile(np.arange(terrain.n), (len(legs), 1))
-        idx = np.take_along_axis(idx, np.lexsort((idx, np.take_along_axis(d, idx, axis=1))), axis=1)  # by distance
+        rows = np.arange(len(legs))[:, None]  # fancy indexing: take_along_axis without its per-call overhead
+        idx = idx[rows, np.lexsort((idx, d[rows, idx]))]  # by distance, ties by index
         if box:
             u = self.robot.box_coords(np.repeat(legs, k), terrain.piles[idx.ravel()], com, euler)
-            order = np.argsort(np.abs(u).max(axis=1).reshape(len(legs), k), axis=1, kind="stable")
-            idx = np.take_along_axis(idx, order, axis=1)
+            idx = idx[rows, np.argsort(np.abs(u).max(axis=1).reshape(len(legs), k), axis=1, kind="stable")]
         idx = idx[:, :n]
         return idx[0] if one else idx
 

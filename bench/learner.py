@@ -37,6 +37,8 @@ def main(argv=None) -> dict:
     p.add_argument("--updates", type=int, default=3, help="timed updates (after one warm-up)")
     p.add_argument("--epochs", type=int, default=None, help="override PPOConfig.ppo_epochs")
     p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
+    p.add_argument("--minibatch-by", default=None, choices=["frames", "rows"],
+                   help="override PPOConfig.minibatch_by (rows: minibatches of whole env rows, fewer fields each)")
     p.add_argument("--shared-encoder", action="store_true", help="critic reads the actor's GAT (detached)")
     p.add_argument("--no-dedup", action="store_true",
                    help="encode every frame's field instead of each distinct field once (for comparison)")
@@ -49,6 +51,8 @@ def main(argv=None) -> dict:
         ppo_kw["ppo_epochs"] = a.epochs
     if a.mini_batch is not None:
         ppo_kw["mini_batch_size"] = a.mini_batch
+    if a.minibatch_by is not None:
+        ppo_kw["minibatch_by"] = a.minibatch_by
     pol = PolicyConfig(critic_shares_encoder=a.shared_encoder)
     ppo = PPOConfig(**ppo_kw)
 

@@ -55,18 +55,20 @@ def validate(
     within `margin` of the field rectangle `field_bounds` (x_min, x_max, y_min, y_max). Far-off positions are a
     caller bug (a frame or unit mix-up), not a transition the robot could attempt.
     """
-    shapes = {"com0": (3,), "euler0": (3,), "com1": (3,), "euler1": (3,), "stance_feet": (3, 3), "swing_feet": (3, 3)}
     arrays = {}
-    for name, shape in shapes.items():
-        try:
-            a = np.asarray(getattr(request, name), dtype=float)
-        except (TypeError, ValueError) as exc:
-            return _invalid(f"{name} is not numeric: {exc}")
+    for name, shape in _SHAPES.items():
+        a = getattr(request, name)
+        if not (isinstance(a, np.ndarray) and a.dtype == np.float64):
+            try:
+                a = np.asarray(a, dtype=float)
+            except (TypeError, ValueError) as exc:
+                return _invalid(f"{name} is not numeric: {exc}")
         if a.shape != shape:
             return _invalid(f"{name} has shape {a.shape}, expected {shape}")
-        if not np.all(np.isfinite(a)):
-            return _invalid(f"{name} contains NaN or inf: {a.tolist()}")
         arrays[name] = a
+    if not np.isfinite(np.concatenate([a.ravel() for a in arrays.values()])).all():
+        name = next(n for n, a in arrays.items() if not np.all(np.isfinite(a)))
+        return _invalid(f"{name} contains NaN or inf: {arrays[name].tolist()}")
     c = request.stance_tripod
     if isinstance(c, (bool, np.bool_)) or not isinstance(c, (int, np.integer)) or int(c) not in (0, 1):
         return _invalid(f"stance_tripod must be 0 or 1, got {c!r}")
@@ -77,16 +79,24 @@ def validate(
     if not math.isfinite(duration) or duration <= 0.0:
         return _invalid(f"duration must be finite and > 0 s, got {duration!r}")
     x0, x1, y0, y1 = field_bounds
-    for name in ("com0", "com1", "stance_feet", "swing_feet"):
-        xy = arrays[name].reshape(-1, 3)[:, :2]
-        out = np.maximum.reduce([x0 - xy[:, 0], xy[:, 0] - x1, y0 - xy[:, 1], xy[:, 1] - y1])
-        if np.max(out) > margin:
-            i = int(np.argmax(out))
-            return _invalid(
-                f"{name}{'' if name.startswith('com') else f'[{i}]'} at xy = {xy[i].round(3).tolist()} m is "
-                f"{out[i]:.3f} m outside the field {tuple(field_bounds)} (allowed margin {margin} m)"
-            )
+    xy = np.concatenate([arrays[n].reshape(-1, 3)[:, :2] for n in _POSITIONS])  # (8, 2): com0, com1, 3 + 3 feet
+    out = np.maximum(np.maximum(x0 - xy[:, 0], xy[:, 0] - x1), np.maximum(y0 - xy[:, 1], xy[:, 1] - y1))
+    if out.max() > margin:  # report the first field outside (in _POSITIONS order), at its worst row
+        name = _POSITION_ROWS[int(np.argmax(out > margin))][0]
+        rows = [r for r, (n, _) in enumerate(_POSITION_ROWS) if n == name]
+        k = rows[int(np.argmax(out[rows]))]
+        i = _POSITION_ROWS[k][1]
+        return _invalid(
+            f"{name}{'' if name.startswith('com') else f'[{i}]'} at xy = {xy[k].round(3).tolist()} m is "
+            f"{out[k]:.3f} m outside the field {tuple(field_bounds)} (allowed margin {margin} m)"
+        )
     return None
+
+
+_SHAPES = {"com0": (3,), "euler0": (3,), "com1": (3,), "euler1": (3,), "stance_feet": (3, 3), "swing_feet": (3, 3)}
+_POSITIONS = ("com0", "com1", "stance_feet", "swing_feet")
+_POSITION_ROWS = [("com0", 0), ("com1", 0)] + [(n, i) for n in ("stance_feet", "swing_feet") for i in range(3)]
+"""(field, row) of each row of the stacked positions that `validate` checks against the field rectangle."""
 
 
 def _invalid(message: str) -> FeasibilityResult:

@@ -119,6 +119,21 @@ class PPOLearner:
         data.set("state_value", v)
         nxt.set("state_value", v_next)
 
+    def _minibatches(self, data: TensorDictBase, n_mb: int):
+        """The epoch's minibatches (flat, without "next": the loss does not read it), by PPOConfig.minibatch_by."""
+        rows = self.cfg.minibatch_by == "rows" and data.shape[0] >= n_mb
+        if self.cfg.minibatch_by not in ("frames", "rows"):
+            raise ValueError(f"minibatch_by must be 'frames' or 'rows', got {self.cfg.minibatch_by!r}")
+        root = data.exclude("next")
+        if rows:
+            perm = torch.randperm(data.shape[0], generator=self.generator)
+            for idx in perm.tensor_split(n_mb):
+                yield root[idx].reshape(-1)
+        else:
+            flat = root.reshape(-1)
+            for idx in torch.randperm(flat.numel(), generator=self.generator).tensor_split(n_mb):
+                yield flat[idx]
+
     def update(self, batch: TensorDictBase) -> dict[str, float]:
         """One PPO update: GAE, then `ppo_epochs` passes of minibatches drawn without replacement. Returns means
         over the gradient steps of the losses and diagnostics, plus timing."""
@@ -150,10 +165,7 @@ class PPOLearner:
                         "value_norm_mean": float(self.critic.module.target_mean),
                         "value_norm_std": float(self.critic.module.target_std),
                     }
-            flat = data.exclude("next").reshape(-1)  # the loss needs no next observation: don't copy it
-            perm = torch.randperm(n, generator=self.generator)
-            for idx in perm.tensor_split(n_mb):
-                mb = flat[idx]
+            for mb in self._minibatches(data, n_mb):
                 out = self.loss(mb)
                 total = out["loss_objective"] + out["loss_critic"]
                 if "loss_entropy" in out.keys():
