@@ -11,8 +11,9 @@
   segments whose oldest frame is more than `--max-policy-lag` versions behind the learner are dropped (a segment
   is the unit: the [B, T] layout needs whole rows) and the newest B rows are assembled
   (`actors.actor.unpack_segments`) and given to `PPOLearner.update`.
-- TensorBoard under <logdir>/<name>/: every scalar of deploy.serial (same tags), plus perf/env_steps_s (actors'
-  collection rate), perf/feasibility_requests_s, pool/solve_p50_s, pool/solve_p95_s, pool/workers_alive,
+- TensorBoard under <logdir>/<name>/: every scalar of deploy.serial (same tags, among them tfm/certified_share,
+  tfm/stage/<stage> and tfm/check_ms/<stage> from the frames' "stage" and "check_s"), plus perf/env_steps_s
+  (actors' collection rate), perf/feasibility_requests_s, pool/solve_p50_s, pool/solve_p95_s, pool/workers_alive,
   pool/busy_fraction, pool/in_flight (from worker and actor metrics), pool/{retries,timeouts,busy,vanished,
   gave_up} (the actors' dispatcher totals; a gave_up request is a time_limit step no worker answered),
   rollout/policy_lag_{min,mean,max}, rollout/{received_frames,dropped_lag,duplicates,gaps}. Checkpoints
