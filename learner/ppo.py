@@ -28,7 +28,8 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from common.config import PolicyConfig, PPOConfig
-from common.policy import OBS_KEYS, export_actor_weights, load_actor_weights, make_actor, make_critic
+from common.policy import (OBS_KEYS, enable_field_cache, export_actor_weights, load_actor_weights, make_actor,
+                           make_critic)
 from learner import checkpoint as ckpt
 
 CHECKPOINT_FORMAT = 1
@@ -112,10 +113,18 @@ class PPOLearner:
         return data
 
     def _values(self, data: TensorDictBase) -> None:
-        """V(s_t) → "state_value" and V(s_{t+1}) → ("next", "state_value"), one critic call each."""
-        v = self.critic.module(*(data.get(k) for k in OBS_KEYS))
-        nxt = data.get("next")
-        v_next = self.critic.module(*(nxt.get(k) for k in OBS_KEYS))
+        """V(s_t) → "state_value" and V(s_{t+1}) → ("next", "state_value"), one critic call each (no grad).
+
+        s_t and s_{t+1} share their pile fields, so the critic's field encoder caches each field's embeddings
+        for the two calls (the weights do not change between them): the GAT runs once per field, not twice."""
+        critic = self.critic.module
+        enable_field_cache(critic, 1 << 30)
+        try:
+            v = critic(*(data.get(k) for k in OBS_KEYS))
+            nxt = data.get("next")
+            v_next = critic(*(nxt.get(k) for k in OBS_KEYS))
+        finally:
+            enable_field_cache(critic, 0)  # gradient steps follow: never serve stale embeddings
         data.set("state_value", v)
         nxt.set("state_value", v_next)
 
