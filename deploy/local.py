@@ -2,16 +2,18 @@
 
 The launcher runs the Zenoh router itself (loopback, a free port unless --endpoint), then starts the learner,
 N actors and M feasibility workers as separate processes (none with --feasibility kinematic: the actors then
-check endpoint kinematics themselves; with tfm the actors run the TFM's certificate too and send the workers
-only what it cannot decide, unless --no-actor-certificate; --no-certificate solves every valid step), and prints one progress line per learner update (steps, env and training
-steps/s, success rate and reward over the last 100 episodes, workers alive and busy, policy lag, ETA).
+check endpoint kinematics themselves; with tfm the actors also run the TFM's certificate and send the workers
+only what it cannot decide, unless --no-actor-certificate; --no-certificate solves every valid step), and prints
+one progress line per learner update (steps, env and training steps/s, success rate and reward over the last
+100 episodes, workers alive and busy, policy lag, ETA).
 
 Default --total-steps is 200 000: a fifth of the paper's 1M, enough for the success rate to move on E1, and
-finite: about a quarter of an hour on a 2-core machine (bench.pipeline measured ~190 trained steps/s with 2
-workers and the certificate, 62 without it; the learner's PPO update is now what limits the rate). Child logs go to <logdir>/<name>/logs/, TensorBoard events and checkpoint.pt to <logdir>/<name>/;
---resume continues that checkpoint. At exit the launcher writes
-<logdir>/<name>/local_summary.json (exit codes, pids, CPU seconds per role, the steady-state window between the
-learner's first and last update: training steps/s, worker busy fraction, CPU per role).
+finite: about 20–30 minutes on a 2-core machine (bench.pipeline measured 140–190 trained steps/s with 2 workers
+and the certificate, 46–62 without it; the learner's PPO update is what limits the rate). Child logs go to
+<logdir>/<name>/logs/, TensorBoard events and checkpoint.pt to <logdir>/<name>/; --resume continues that
+checkpoint. At exit the launcher writes <logdir>/<name>/local_summary.json (exit codes, pids, CPU seconds per
+role, the steady-state window between the learner's first and last update: training steps/s, worker busy
+fraction, CPU per role).
 
 Ctrl-C or SIGTERM: actors, then the learner (it finishes its update and writes a final checkpoint), then the
 workers are stopped; exit 0. A second Ctrl-C kills them at once. A worker or actor that dies is reported with

@@ -23,16 +23,15 @@ lbg/ubg/lbz/ubz and `check_tol`). A point that passes is a witness and the trans
 proves nothing and the NLP decides as before. So the certificate can turn a solve into a fast "feasible", never
 into "infeasible".
 
-Profiles (tried in order, cheapest path first): a sine velocity profile (smooth, zero at both ends) and a
+Profiles, tried in order: a sine velocity profile (smooth, zero at both ends) and a
 triangular one (the lowest peak acceleration for a given displacement among the profiles that start and end at
 rest, 4 Δr / T² against the sine's π²/2 Δr / T²), which matters when friction is what binds.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -231,8 +230,8 @@ def _idx(mask: np.ndarray) -> list[int]:
 def _least_norm_forces(q: list, force, tau):
     """The least-norm scaled forces (u_1, u_2, u_3) with Σ u_i = force and Σ q_i × u_i = tau (q_i: foot i
     relative to the CoM). With q_i = q̄ + e_i (Σ e_i = 0) the torque about the feet's centroid is
-    tau' = tau − q̄ × force, and u_i = force / 3 − e_i × λ with M λ = tau', M = Σ (|e_i|² I − e_i e_iᵀ), lies in
-    the range of the wrench matrix's transpose, so it is the least-norm solution of those 6 equations. M is
+    tau' = tau − q̄ × force, and u_i = force / 3 − e_i × λ with M λ = tau', M = Σ (|e_i|² I − e_i e_iᵀ), lies
+    in the range of the wrench matrix's transpose, so it is the least-norm solution of those 6 equations. M is
     singular only for collinear feet (no torque about their line): then the result is not finite."""
     qbar = (q[0] + q[1] + q[2]) / 3
     e = [qi - qbar for qi in q]

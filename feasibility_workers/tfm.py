@@ -235,8 +235,8 @@ class TFM:
 
     mode "fast": the training settings (max_iter, tol, max_cpu_time, max_wall_time from TFMConfig), certificate
     first. mode "reference": no certificate and a tight solve (reference_tol, reference_max_iter, no practical
-    time cap), used only to validate the fast mode. Its rule differs in one point: "Solved_To_Acceptable_Level" also counts for (b). At
-    reference_tol = 1e-10 MUMPS sometimes cannot reach the tolerance and Ipopt stops after 15 iterations at the
+    time cap), used only to validate the fast mode. Its rule differs in one point: "Solved_To_Acceptable_Level"
+    also counts for (b). At reference_tol = 1e-10 MUMPS sometimes cannot reach the tolerance and Ipopt stops after 15 iterations at the
     acceptable level (KKT error ≤ 1e-6) on a point that (c) certifies as feasible; treating that as infeasible
     made the reference, not the fast mode, wrong (seen once in 200 boundary cases). Feasibility is what (c)
     certifies; optimality is not asked for.
