@@ -46,6 +46,7 @@ one_thread()  # before numpy is imported: one core per actor process
 
 import argparse  # noqa: E402
 import functools  # noqa: E402
+import math  # noqa: E402
 import signal  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
@@ -342,6 +343,7 @@ class WeightsFollower:
     def __init__(self, bus, run: str):
         self.bus, self.key_latest = bus, P.keys.latest_weights(run)
         self.sub = bus.subscribe_latest(P.keys.weights(run))
+        self.refused, self._last_log = 0, -math.inf
 
     def first(self, stop: threading.Event, timeout: float = 2.0, period: float = 0.5) -> P.Weights | None:
         while not stop.is_set():
@@ -355,8 +357,24 @@ class WeightsFollower:
         return None
 
     def newest(self) -> P.Weights | None:
+        """The newest well-formed put since the last call, or None. A payload that is not a valid `Weights`
+        (any peer on the router can put on the key) is counted in `refused`, logged at most every 10 s and
+        dropped: it never raises out of the actor's loop."""
         sample = self.sub.try_recv()
-        return None if sample is None else P.decode(sample.payload.to_bytes(), expect=P.Weights)
+        if sample is None:
+            return None
+        try:
+            return P.decode(sample.payload.to_bytes(), expect=P.Weights)
+        except P.ProtocolError as e:
+            self.refuse(f"bad weights put: {e}")
+            return None
+
+    def refuse(self, why: str) -> None:
+        self.refused += 1
+        now = time.monotonic()
+        if now - self._last_log >= 10.0:
+            self._last_log = now
+            print(f"[actor] refused weights ({self.refused} so far): {why[:300]}", file=sys.stderr, flush=True)
 
 
 class _Rates:
@@ -456,7 +474,10 @@ def main(argv=None) -> int:
         while not stop.is_set() and not parent_gone():
             w = weights.newest()  # loaded between inference batches; a lower version: the learner restarted
             if w is not None and w.version != actor.version:
-                actor.set_weights(w.state)
+                try:
+                    actor.set_weights(w.state)
+                except ValueError as e:  # decodes, but does not fit this policy: keep acting with the old
+                    weights.refuse(str(e))
             seq = actor.seq
             actor.step()
             # Every period, and at once with the first segment: the learner's first update then sees actor

@@ -423,10 +423,19 @@ def enable_field_cache(module: nn.Module, n_fields: int) -> None:
 
 def load_actor_weights(actor: nn.Module, weights: dict) -> int:
     """Load a dict made by `export_actor_weights` (numpy arrays or tensors) into `actor` in place (strict: every
-    name must match, shapes included). Returns the version."""
+    name must match, shapes and floating dtypes included). Returns the version. Weights that do not fit raise
+    ValueError before anything is copied, so a refused dict never leaves the actor half loaded."""
     import numpy as np
 
     state = {k: torch.as_tensor(np.asarray(v)) for k, v in weights.items() if k != WEIGHTS_VERSION_KEY}
+    own = actor.state_dict()
+    if set(state) != set(own):
+        missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+        raise ValueError(f"weights do not fit the policy: missing {missing[:5]}, unexpected {extra[:5]}")
+    for k, t in state.items():
+        if t.shape != own[k].shape or t.is_floating_point() != own[k].is_floating_point():
+            raise ValueError(f"weights do not fit the policy: {k} is {t.dtype} {tuple(t.shape)}, "
+                             f"expected {own[k].dtype} {tuple(own[k].shape)}")
     actor.load_state_dict(state, strict=True)
     for m in actor.modules():
         if isinstance(m, FieldEncoder):

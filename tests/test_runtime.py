@@ -177,6 +177,36 @@ def test_weights_reach_actors_and_late_joiners(zenoh_hub, run_name, tfm):
         assert late.version == 3
 
 
+def test_malformed_or_misfit_weights_are_refused_not_fatal(zenoh_hub, run_name, tfm):
+    """Garbage, a wrong message type and weights of another shape on the weights key: each is refused (counted,
+    nothing loaded, the actor's policy unchanged) and well-formed weights after them still arrive."""
+    with open_session(zenoh_hub) as lbus, open_session(zenoh_hub) as abus:
+        follower = WeightsFollower(abus, run_name)
+        actor = make_local_actor(tfm, "a0", lambda m: None)
+        actor.set_weights(export_actor_weights(actor.policy, 0))
+        before = {k: v.clone() for k, v in actor.policy.state_dict().items()}
+        pub = lbus.publisher(P.keys.weights(run_name))
+        time.sleep(0.3)
+        good = export_actor_weights(make_actor(POLICY), 5)
+        misfit = {k: (v[..., :1] if v.ndim else v) for k, v in good.items()}  # every tensor cut to width 1
+        for i, payload in enumerate((b"\x93garbage", P.encode(P.Status("x", "y", 0.0, "s")))):
+            pub.put(payload)
+            deadline = time.monotonic() + 5.0
+            while follower.refused <= i and time.monotonic() < deadline:
+                assert follower.newest() is None  # never raises, never returns a bad message
+                time.sleep(0.05)
+        assert follower.refused == 2
+        pub.put(P.encode(P.Weights(4, misfit)))
+        w = _wait_weights(follower, 4, timeout=5.0)  # well-formed on the wire, but not this policy's shapes
+        with pytest.raises(ValueError, match="do not fit"):
+            actor.set_weights(w.state)
+        assert actor.version == 0
+        assert all(torch.equal(before[k], v) for k, v in actor.policy.state_dict().items()), "nothing half-loaded"
+        pub.put(P.encode(P.Weights(5, good)))
+        w = _wait_weights(follower, 5)
+        assert w is not None and actor.set_weights(w.state) == 5
+
+
 def test_segments_beyond_max_lag_are_dropped(tfm):
     sent = []
     actor = make_local_actor(tfm, "a0", sent.append, n_envs=1, segment=4)
