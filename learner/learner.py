@@ -138,6 +138,8 @@ class SegmentBuffer:
 # ----- what the other processes report ----------------------------------------------------------------------------
 DISPATCH_COUNTERS = ("retries", "timeouts", "busy", "vanished", "gave_up")
 """Dispatcher counters (actors' `Dispatcher.stats()`) logged as pool/<name>."""
+ENV_RATE_WINDOW = 10.0
+"""Seconds over which the actors' collection rate is measured from their step totals."""
 
 
 class Telemetry:
@@ -148,6 +150,7 @@ class Telemetry:
         self.workers_alive: set[str] = set()
         self.actors: dict[str, tuple[float, dict]] = {}  # id → (receipt time, latest values)
         self.workers: dict[str, tuple[float, dict]] = {}
+        self._steps: dict[str, deque] = {}  # actor id → (receipt time, env steps so far) of recent reports
         self._win = defaultdict(float)
         self._p50: list[float] = []
         self._p95: list[float] = []
@@ -185,10 +188,30 @@ class Telemetry:
                     self._p95.append(float(v["solve_p95"]))
             elif m.role == "actor":
                 self.actors[m.id] = (now, m.values)
+                hist = self._steps.setdefault(m.id, deque())
+                if isinstance(m.values.get("env_steps"), (int, float)):
+                    hist.append((now, float(m.values["env_steps"])))
+                while len(hist) > 1 and hist[0][0] < now - ENV_RATE_WINDOW:
+                    hist.popleft()
 
     def fresh(self, table: dict, age: float = 3.0) -> list[dict]:
         now = time.monotonic()
         return [v for t, v in table.values() if now - t <= age]
+
+    def env_steps_rate(self) -> float:
+        """Env steps/s of the fresh actors over the last ENV_RATE_WINDOW s, from their step totals. An actor's
+        own per-second rate reads 0 whenever it waits for the learner's weights, which it does for most of the
+        second after each update once the learner is the bottleneck; an actor with one report counts that rate."""
+        now, rate = time.monotonic(), 0.0
+        for aid, (t, values) in self.actors.items():
+            if now - t > 3.0:
+                continue
+            hist = self._steps.get(aid, ())
+            if len(hist) > 1 and hist[-1][0] > hist[0][0]:
+                rate += max(0.0, hist[-1][1] - hist[0][1]) / (hist[-1][0] - hist[0][0])
+            else:
+                rate += float(values.get("env_steps_s", 0.0))
+        return rate
 
     def snapshot(self) -> dict[str, float]:
         """Aggregates since the last snapshot (pool) and over the latest actor reports."""
@@ -204,7 +227,7 @@ class Telemetry:
         out["pool/workers_alive"] = float(len(self.workers_alive))
         out["rollout/actors_reporting"] = float(len(actors))
         if actors:
-            out["perf/env_steps_s"] = sum(a.get("env_steps_s", 0.0) for a in actors)
+            out["perf/env_steps_s"] = self.env_steps_rate()
             out["pool/in_flight"] = sum(a.get("dispatcher_in_flight", 0.0) for a in actors)
             for k in DISPATCH_COUNTERS:  # totals since the actors started
                 out[f"pool/{k}"] = float(sum(a.get(f"dispatcher_{k}", 0) for a in actors))
@@ -420,7 +443,7 @@ class LearnerProcess:
              "updates": self.learner.updates, "version": self.learner.version, "segments_received": ib.received,
              "frames_received": ib.frames, "buffered": self.buffer.frames, "dropped_lag": self.buffer.dropped_frames,
              "duplicates": ib.duplicates, "gaps": ib.gaps, "workers_alive": len(self.tele.workers_alive),
-             "actors_reporting": len(actors), "env_steps_s": sum(x.get("env_steps_s", 0.0) for x in actors),
+             "actors_reporting": len(actors), "env_steps_s": self.tele.env_steps_rate(),
              "success_rate": ep.success, "episode_reward": ep.reward, "episodes": ep.total,
              "policy_lag_mean": self.last_lag, **self.clock.rates()}
         v = {k: (None if isinstance(x, float) and not math.isfinite(x) else x) for k, x in v.items()}

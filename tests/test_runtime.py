@@ -207,6 +207,23 @@ def test_malformed_or_misfit_weights_are_refused_not_fatal(zenoh_hub, run_name, 
         assert w is not None and actor.set_weights(w.state) == 5
 
 
+def test_env_rate_comes_from_step_totals_not_the_last_second(monkeypatch):
+    """An actor throttled by a slow learner reports env_steps_s 0 right after each update; the learner's
+    collection rate is measured from the step totals over the window instead."""
+    from learner import learner as L
+
+    clock = [100.0]
+    monkeypatch.setattr(L.time, "monotonic", lambda: clock[0])
+    tele = L.Telemetry()
+    for t, steps, rate in ((100.0, 0, 300.0), (102.0, 400, 0.0), (104.0, 800, 0.0)):
+        clock[0] = t
+        tele.fifo.put(("m", P.encode(P.Metrics("actor", "a0", t, {"env_steps": steps, "env_steps_s": rate}))))
+        tele.drain()
+    assert tele.env_steps_rate() == pytest.approx(200.0)  # 800 steps in 4 s, though the last report said 0
+    clock[0] = 120.0
+    assert tele.env_steps_rate() == 0.0  # a silent actor no longer counts
+
+
 def test_segments_beyond_max_lag_are_dropped(tfm):
     sent = []
     actor = make_local_actor(tfm, "a0", sent.append, n_envs=1, segment=4)
