@@ -59,7 +59,7 @@ import torch  # noqa: E402
 
 from actors.mdp import REASON_CODES, PileMDP, State  # noqa: E402
 from common import protocol as P  # noqa: E402
-from common.config import BusConfig, EnvConfig, PolicyConfig, TFMConfig  # noqa: E402
+from common.config import BusConfig, EnvConfig, PolicyConfig, TFMConfig, env_piles, piles_arg, piles_text  # noqa: E402
 from common.transition import FeasibilityResult, stage_and_time  # noqa: E402
 
 FIELD_KEYS = ("piles", "pile_mask", "knn", "field_id")
@@ -399,7 +399,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--id", required=True, help="actor id, unique in the run")
     p.add_argument("--envs", type=int, default=8, help="environments stepped by this actor")
     p.add_argument("--env", default="E1", choices=["E1", "E2", "E3", "E4"], help="terrain kind")
-    p.add_argument("--piles", type=int, default=600, help="piles per field")
+    p.add_argument("--piles", type=piles_arg, default="600", metavar="NP[,NP...]",
+                   help="piles per field; several (400,500,600): each episode draws one")
     p.add_argument("--feasibility", default="tfm", choices=["tfm", "kinematic"],
                    help="tfm: endpoint check here, NLP on the worker pool; kinematic: endpoint check only")
     p.add_argument("--certificate", action=argparse.BooleanOptionalAction, default=TFMConfig().certificate,
@@ -447,7 +448,7 @@ def main(argv=None) -> int:
 
     policy_cfg = PolicyConfig(**parse_overrides(a.set)["policy"])
     over = {"max_steps": a.max_episode_steps} if a.max_episode_steps else {}
-    env_cfg = EnvConfig(kind=a.env, n_piles=a.piles, feasibility=a.feasibility,
+    env_cfg = EnvConfig(kind=a.env, feasibility=a.feasibility, **env_piles(a.piles),
                         tfm=TFMConfig(certificate=a.certificate), **over)
     tfm = TFM(env_cfg.robot, env_cfg.tfm)
     with open_session(a.endpoint, path=a.config) as bus:
@@ -468,7 +469,7 @@ def main(argv=None) -> int:
                       a.segment, seed=a.seed * 1_000_003 + first.version,  # fresh episodes after a resume
                       frames_ahead=a.frames_ahead)
         actor.set_weights(first.state)
-        print(f"[actor {a.id}] {a.envs} envs on {a.env}/{a.piles}, {a.feasibility}; weights v{actor.version}",
+        print(f"[actor {a.id}] {a.envs} envs on {a.env}/{piles_text(a.piles)}, {a.feasibility}; weights v{actor.version}",
               flush=True)
         rates, t_metrics = _Rates(), time.monotonic()
         while not stop.is_set() and not parent_gone():

@@ -62,14 +62,20 @@ def greedy_policy(mdp: PileMDP, checker, seed: int = 0, tries: int = 32):
 def checkpoint_policy(path: str, deterministic: bool = False):
     """The actor of a PPO checkpoint (learner.ppo) as an `act` function: sampled actions by default, tanh(μ) with
     `deterministic` (a deterministic policy repeats a rejected action: the state does not change)."""
+    from learner.ppo import PPOLearner
+
+    return module_policy(PPOLearner.from_checkpoint(path)[0].actor, deterministic)
+
+
+def module_policy(actor, deterministic: bool = False):
+    """A policy module (common.policy's actor) as an `act` function. Turns on the module's field cache: pass a
+    copy of a module that is still being trained."""
     import torch
     from tensordict import TensorDict
 
     from common.policy import deterministic as deterministic_mode
     from common.policy import enable_field_cache
-    from learner.ppo import PPOLearner
 
-    actor = PPOLearner.from_checkpoint(path)[0].actor
     enable_field_cache(actor, 2)
 
     def act(obs, state: State) -> np.ndarray:

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from actors.reach import ReachSearch
 from common.config import EnvConfig
 from common.observation import HEIGHT_SCALE, KNN, REJECTIONS_CAP, REJECTIONS_SCALE
 from common.robot import TRIPODS, Hexapod, euler_to_matrix, plane_attitude
@@ -98,16 +99,20 @@ class PileMDP:
             raise ValueError(f"feasibility must be 'tfm' or 'kinematic', got {self.cfg.feasibility!r}")
         if self.cfg.candidate_metric not in ("box", "euclidean"):
             raise ValueError(f"candidate_metric must be 'box' or 'euclidean', got {self.cfg.candidate_metric!r}")
+        if self.cfg.selector_mapping not in ("reachable", "all"):
+            raise ValueError(f"selector_mapping must be 'reachable' or 'all', got {self.cfg.selector_mapping!r}")
         self.robot = robot or Hexapod(self.cfg.robot)
         c = self.cfg
         self.scale = np.array([c.max_dcom_xy, c.max_dcom_xy, c.max_dcom_z, c.max_datt, c.max_datt])
+        self.reach = ReachSearch(self.robot, self.scale)
 
     # ----- reset (§4.2) ----------------------------------------------------------------------------------------
     def reset(self, seed: int) -> State:
         """A new field, start and target drawn from `seed`; resampled until the initial stance is kinematic."""
         rng = np.random.default_rng(seed)
         c = self.cfg
-        terrain = make_terrain(c.kind, c.n_piles, int(rng.integers(2**31)), c.terrain)
+        n_piles = int(rng.choice(c.piles_draw)) if c.piles_draw else c.n_piles
+        terrain = make_terrain(c.kind, n_piles, int(rng.integers(2**31)), c.terrain)
         if terrain.n > c.max_piles:
             raise ValueError(f"field has {terrain.n} piles but max_piles is {c.max_piles}")
         x0, x1, y0, y1 = terrain.bounds
@@ -173,14 +178,20 @@ class PileMDP:
         d = a[:5] * self.scale
         if self.cfg.stance_projection:
             d = d * self._stance_fraction(state, d)
-        com = state.com + d[:3]
-        euler = state.euler + np.array([d[3], d[4], 0.0])
-        terrain = state.episode.terrain
+        terrain, swing = state.episode.terrain, state.swing_legs
+        com, euler = state.com + d[:3], state.euler + np.array([d[3], d[4], 0.0])
         if not terrain.contains(com):
             return Proposal(None, com, euler, np.full(3, -1))
-        n_p = self.cfg.n_candidates
+        cands, inside = self._candidates_inside(terrain, swing, com, euler)
+        if self.cfg.reach_projection and not inside.any(axis=1).all():
+            repaired = self.reach.repair(terrain, state, d)
+            if repaired is not None:
+                com, euler = state.com + repaired[:3], state.euler + np.array([repaired[3], repaired[4], 0.0])
+                cands, inside = self._candidates_inside(terrain, swing, com, euler)
         picks = np.empty(3, dtype=np.int64)
-        for j, cand in enumerate(self.candidates(terrain, state.swing_legs, com, euler, n_p)):
+        for j, cand in enumerate(cands):
+            if self.cfg.selector_mapping == "reachable" and inside[j].any():
+                cand = cand[inside[j]]
             k = min(int(np.floor(len(cand) * (a[5 + j] + 1.0) / 2.0)), len(cand) - 1)
             picks[j] = cand[k]
         request = TransitionRequest(
@@ -189,6 +200,13 @@ class PileMDP:
             stance_tripod=state.tripod, duration=self.cfg.robot.step_duration,
         )  # fmt: skip
         return Proposal(request, com, euler, picks)
+
+    def _candidates_inside(self, terrain: Terrain, legs, com, euler) -> tuple[np.ndarray, np.ndarray]:
+        """The n_p candidates of each swing leg at a pose and whether each lies inside the leg's box there."""
+        n_p = self.cfg.n_candidates
+        cands = self.candidates(terrain, legs, com, euler, n_p)
+        u = self.robot.box_coords(np.repeat(legs, n_p), terrain.piles[cands.ravel()], com, euler)
+        return cands, np.all(np.abs(u) <= 1.0, axis=1).reshape(cands.shape)
 
     def _stance_fraction(self, state: State, d: np.ndarray) -> float:
         """The largest t in [0, 1] (bisection, 1/2^STANCE_BISECTIONS) with the stance feet inside their boxes

@@ -58,7 +58,7 @@ def main(argv=None) -> dict:
 
     t0 = time.perf_counter()
     torch.manual_seed(1)
-    batch = synthetic_batch(a.envs, a.steps, a.episodes, n_piles=a.piles, max_piles=600, seed=0,
+    batch = synthetic_batch(a.envs, a.steps, a.episodes, n_piles=a.piles, max_piles=max(600, a.piles), seed=0,
                             actor=make_actor(pol))
     gen_s = time.perf_counter() - t0
     learner = PPOLearner(pol, ppo)
@@ -85,7 +85,7 @@ def main(argv=None) -> dict:
         "update_s": round(total / a.updates, 3),
         "update_s_min": round(min(times), 3),
         "batch": {"envs": a.envs, "steps": a.steps, "frames": n, "episodes_per_env": a.episodes,
-                  "distinct_fields": count_fields(batch), "piles": a.piles, "max_piles": 600},
+                  "distinct_fields": count_fields(batch), "piles": a.piles, "max_piles": max(600, a.piles)},
         "settings": {"ppo_epochs": ppo.ppo_epochs, "mini_batch_size": ppo.mini_batch_size,
                      "grad_steps_per_update": int(last.get("grad_steps", 0)),
                      "recompute_advantage": ppo.recompute_advantage},

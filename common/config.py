@@ -7,6 +7,7 @@ robot of this size and each carries a line on why.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -121,8 +122,12 @@ class EnvConfig:
     """Terrain kind E1..E4."""
     n_piles: int = 600
     """Np, the number of piles of the field (E4 has its own fixed count)."""
+    piles_draw: tuple[int, ...] = ()
+    """When not empty, every reset draws Np uniformly from these values (from the reset seed) instead of using
+    n_piles: one policy trained across densities (issue 16; `--piles 400,500,600` on the command lines)."""
     max_piles: int = 600
-    """Observations are padded to this many piles with a mask, so fields of 400–600 piles batch together."""
+    """Observations are padded to this many piles with a mask, so fields of 400–600 piles batch together.
+    Command lines raise it to their largest Np (`env_piles`); every process of one run must use the same."""
     n_candidates: int = 5
     """n_p of eq. (3): the selector k picks among this many piles nearest to a swing leg's box centre. Not in the
     paper. The box holds ~3 piles of a 600-pile field; beyond the 5th nearest a pile is rarely inside it."""
@@ -141,6 +146,19 @@ class EnvConfig:
     and the deterministic (mean-action) policy of the evaluation protocol then repeats a rejected action forever:
     E1/kinematic after 80k steps, 70 % success sampled vs 3 % deterministic (30 episodes). The TFM still checks
     everything, including the stance boxes along the motion."""
+    reach_projection: bool = True
+    """Not in the paper (issue 16). After `stance_projection`, a body move after which some swing leg has no pile
+    inside its box is replaced by the nearest move (in action units: the proposed move shortened, then a
+    9 × 9 × 5 grid of ΔCoM with the proposed attitude change and with none) after which every swing leg has one,
+    the stance feet stay in their boxes and the CoM in the field (actors.reach). A rejected step leaves the state
+    unchanged, so without it a deterministic policy that walks into such a pose proposes the same unreachable
+    foothold until the cap: every failure of the first shipped policies (E1/600 81 %, E2/600 4 % ASR). Where no
+    candidate works the move is kept and the TFM rejects it ("stuck" in deploy.evaluate's taxonomy). False: the
+    literal reading."""
+    selector_mapping: str = "reachable"
+    """How a selector k of eq. (3) maps onto the n_p candidates. "reachable": onto those of them inside the swing
+    leg's box at the proposed pose when there are any (else onto all n_p), so no value of k picks a pile the leg
+    cannot reach while one it can is among the candidates; "all": the literal ⌊n_p (k+1)/2⌋-th of all n_p."""
     n_local: int = 16
     """Piles around each swing leg's current box centre given to the policy's foothold head, ranked like the
     candidates (`candidate_metric`)."""
@@ -157,8 +175,12 @@ class EnvConfig:
     min_start_target: float = 200 * MM
     """Start and target are resampled until they are at least this far apart (not in the paper; a target inside
     the start area would end the episode at step 0)."""
-    start_margin: float = 150 * MM
-    """Start and target CoM are sampled at least this far inside the field edge, so all six boxes fit."""
+    start_margin: float = 300 * MM
+    """Start and target CoM are sampled at least this far inside the field edge, so that all six boxes lie over
+    the field: at zero attitude the boxes reach 301 mm from the CoM in x and 296 mm in y (the middle legs' box
+    centres sit 272 mm to the side). The first value, 150 mm, put a middle leg's box off the field at 14 % of
+    E1/600 starts, where no body move gives that leg a pile (bench.reach: 86 % of starts could step; 100 % at
+    300 mm), and made targets near the edge unreachable."""
     reward_boundary: float = -1.0
     """r_b: the proposed CoM leaves the field (the state stays)."""
     reward_kinematic: float = -1.0
@@ -280,7 +302,9 @@ class TrainConfig:
     env: str = "E1"
     """Terrain kind E1..E4."""
     n_piles: int = 600
-    """Np of the fields."""
+    """Np of the fields (the largest, when piles_draw is set)."""
+    piles_draw: tuple[int, ...] = ()
+    """EnvConfig.piles_draw of the run's environments: each episode draws Np from these (empty: n_piles)."""
     feasibility: str = "tfm"
     """"tfm" or "kinematic" (the paper's without-TFM baseline)."""
     total_steps: int = 1_000_000
@@ -302,6 +326,9 @@ class TrainConfig:
     max_episode_steps: int = 0
     """Episode cap override for the environments (0: EnvConfig.max_steps, the paper's 300); for short debugging
     and smoke runs."""
+    plan_every: int = 10
+    """Updates between two TensorBoard pictures of the current deterministic policy's plan on a fixed validation
+    field (learner.plan_view: "plan/deterministic" and plan/success, plan/steps; ~1–3 s each); 0: none."""
     certificate: bool = True
     """TFMConfig.certificate of the run's TFMs: the certificate stage before the NLP (False: every kinematically
     valid step costs a solve, as before; the verdicts are the same)."""
@@ -338,6 +365,31 @@ class BusConfig:
     only the requests the certificate could not decide to the pool. False: actors run the endpoint check only
     and every kinematically valid request travels to a worker, which runs the certificate there. Measured with
     bench.pipeline: see the README's runtime table."""
+
+
+def piles_arg(text: str) -> tuple[int, ...]:
+    """The --piles option: one Np ("600") or several ("400,500,600": each episode draws one)."""
+    try:
+        piles = tuple(int(x) for x in str(text).split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NP or NP,NP,... (integers), got {text!r}") from None
+    if not piles or min(piles) < 10:
+        raise argparse.ArgumentTypeError(f"every Np must be at least 10, got {text!r}")
+    return piles
+
+
+def piles_text(piles: tuple[int, ...]) -> str:
+    """How --piles is passed on to child processes ("400,500,600")."""
+    return ",".join(str(p) for p in piles)
+
+
+def env_piles(piles: tuple[int, ...] | int) -> dict:
+    """EnvConfig fields for one Np or a per-episode draw; max_piles grows to the largest Np (a field larger than
+    the paper's 600 piles pads to its own size)."""
+    piles = (piles,) if isinstance(piles, int) else tuple(piles)
+    top = max(piles)
+    return {"n_piles": top, "piles_draw": piles if len(set(piles)) > 1 else (),
+            "max_piles": max(EnvConfig.max_piles, top)}
 
 
 def parse_overrides(items: list[str]) -> dict[str, dict]:

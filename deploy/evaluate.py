@@ -21,6 +21,11 @@ Metrics (per episode, then over episodes; `episode_metrics` and `aggregate`):
                that the full TFM (endpoint check + NLP) also accepts; null with tfm (1 by construction).
                ATR_episode: share of successful episodes all of whose accepted transitions pass the TFM.
   mean_steps, acceptance (accepted / all steps, pooled), reasons (share of all steps by outcome).
+  outcomes     failure taxonomy, share of episodes (`outcome`): success; stuck (a run of >= STUCK_RUN consecutive
+               rejections with the same reason, the deterministic policy repeating itself, or no step accepted
+               at all); boundary (the same,
+               the reason being that the CoM would leave the field); wandering (the cap reached without such a
+               run: the robot kept moving but not to the target). stuck_reasons: what the stuck ones repeated.
 
 Episodes run on --workers spawned processes (default: all cores; 1 runs in this process), one thread each.
 Progress goes to stderr; --out gets {"config", "episodes" (one row per episode), "aggregate"}; the aggregate is
@@ -45,12 +50,15 @@ from typing import Callable, Sequence
 import numpy as np
 
 from actors.episode import StepRecord
-from common.config import EnvConfig
+from common.config import EnvConfig, env_piles
 from common.terrain import KINDS
 from common.transition import FeasibilityResult, TransitionRequest
 from deploy.progress import fmt_eta
 
 FEASIBILITY = ("tfm", "kinematic")
+OUTCOMES = ("success", "stuck", "boundary", "wandering")
+STUCK_RUN = 20
+"""Consecutive rejections with one reason that make a failed episode "stuck" (issue 16)."""
 SEED_BASE = 10_000_000
 SEED_STRIDE = 1000
 Checker = Callable[[TransitionRequest], FeasibilityResult]
@@ -62,6 +70,28 @@ def episode_seed(seed: int, i: int) -> int:
 
 
 # ----- metrics (pure) ------------------------------------------------------------------------------------------
+def outcome(records: Sequence[StepRecord]) -> tuple[str, str | None, int | None]:
+    """(outcome of OUTCOMES, the repeated reason, the step its longest run began) of one episode."""
+    best, best_reason, best_start, run, start = 0, None, None, 0, 0
+    prev = None
+    for i, r in enumerate(records):
+        reason = None if r.step.accepted else r.step.reason
+        if reason is not None and reason == prev:
+            run += 1
+        elif reason is not None:
+            run, start = 1, i
+        else:
+            run = 0
+        prev = reason
+        if run > best:
+            best, best_reason, best_start = run, reason, start
+    if records[-1].step.success:
+        return "success", None, None
+    if best >= STUCK_RUN or not any(r.step.accepted for r in records):
+        return ("boundary" if best_reason == "boundary" else "stuck"), best_reason, best_start
+    return "wandering", None, None
+
+
 def episode_metrics(records: Sequence[StepRecord], full_check: Checker | None = None) -> dict:
     """One episode's row. `full_check` (the full TFM, for kinematic-trained policies) is asked about every
     accepted transition; without it the TFM fields are None."""
@@ -72,7 +102,11 @@ def episode_metrics(records: Sequence[StepRecord], full_check: Checker | None = 
     steps = len(records)
     accepted = [r for r in records if r.step.accepted]
     dist_mm = ep.start_target_dist * 1e3
+    kind, stuck_reason, stuck_from = outcome(records)
     row = {
+        "outcome": kind,
+        "stuck_reason": stuck_reason,
+        "stuck_from": stuck_from,
         "steps": steps,
         "accepted": len(accepted),
         "success": bool(last.success),
@@ -125,6 +159,8 @@ def aggregate(rows: Sequence[dict]) -> dict:
         "mean_steps": steps / len(rows),
         "acceptance": sum(r["accepted"] for r in rows) / steps,
         "reasons": {k: v / steps for k, v in sorted(reasons.items())},
+        "outcomes": {k: sum(r["outcome"] == k for r in rows) / len(rows) for k in OUTCOMES},
+        "stuck_reasons": dict(Counter(r["stuck_reason"] for r in rows if r["stuck_reason"])),
         "mean_final_dist_mm": _mean([r["final_dist_mm"] for r in rows]),
     }
 
@@ -139,7 +175,7 @@ def build_context(checkpoint: str, env: str, piles: int, feasibility: str, max_s
     from actors.mdp import PileMDP
     from feasibility_workers.tfm import TFM
 
-    cfg = EnvConfig(kind=env, n_piles=piles, feasibility=feasibility, max_steps=max_steps)
+    cfg = EnvConfig(kind=env, feasibility=feasibility, max_steps=max_steps, **env_piles(piles))
     full_check = TFM(cfg.robot, cfg.tfm).check if feasibility == "kinematic" else None
     return {"mdp": PileMDP(cfg), "checker": make_checker(cfg), "full_check": full_check,
             "act": checkpoint_policy(checkpoint, deterministic=not sample), "max_steps": max_steps,
@@ -184,7 +220,7 @@ def _worker_task(task: tuple[int, int]) -> dict:
 
 def validate(checkpoint: str, env: str, piles: int, episodes: int, feasibility: str, workers: int,
              max_steps: int) -> dict:
-    """Raise ValueError / FileNotFoundError on bad input; returns the checkpoint's counters."""
+    """Raise ValueError / FileNotFoundError on bad input; returns (the checkpoint file, its counters)."""
     if env not in KINDS:
         raise ValueError(f"unknown env {env!r}; expected one of {', '.join(KINDS)}")
     if feasibility not in FEASIBILITY:
@@ -193,12 +229,9 @@ def validate(checkpoint: str, env: str, piles: int, episodes: int, feasibility: 
                         ("piles", piles, 10)):
         if v < lo:
             raise ValueError(f"{name} must be at least {lo}, got {v}")
-    if piles > EnvConfig().max_piles:
-        raise ValueError(f"piles must be at most EnvConfig.max_piles = {EnvConfig().max_piles}, got {piles}")
-    if not os.path.isfile(checkpoint):
-        raise FileNotFoundError(f"checkpoint not found: {checkpoint}")
     from learner import checkpoint as ckpt
 
+    checkpoint = ckpt.resolve(checkpoint)
     try:
         state = ckpt.load(checkpoint)
         missing = {"actor", "config", "counters"} - set(state)
@@ -207,7 +240,7 @@ def validate(checkpoint: str, env: str, piles: int, episodes: int, feasibility: 
         counters = state["counters"]
     except Exception as exc:  # noqa: BLE001 - any failure here means the file is not a PPO checkpoint
         raise ValueError(f"not a readable PPO checkpoint: {checkpoint} ({type(exc).__name__}: {exc})") from exc
-    return {k: int(v) for k, v in counters.items()}
+    return checkpoint, {k: int(v) for k, v in counters.items()}
 
 
 def evaluate(checkpoint: str, env: str, piles: int = 600, episodes: int = 100, seed: int = 0,
@@ -216,7 +249,7 @@ def evaluate(checkpoint: str, env: str, piles: int = 600, episodes: int = 100, s
     """Run the protocol; returns {"config", "episodes", "aggregate"}. `pool` None: a process pool iff
     workers > 1 (True forces one, for tests)."""
     workers = min(workers or os.cpu_count() or 1, max(episodes, 1))
-    counters = validate(checkpoint, env, piles, episodes, feasibility, workers, max_steps)
+    checkpoint, counters = validate(checkpoint, env, piles, episodes, feasibility, workers, max_steps)
     if episodes > SEED_STRIDE:
         print(f"[evaluate] warning: {episodes} episodes > {SEED_STRIDE}: reset seeds overlap with those of "
               f"seed {seed + 1}", file=sys.stderr)
@@ -260,7 +293,7 @@ def evaluate(checkpoint: str, env: str, piles: int = 600, episodes: int = 100, s
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m deploy.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True, help="a learner.ppo checkpoint (checkpoint.pt)")
+    ap.add_argument("--checkpoint", required=True, help="a learner.ppo checkpoint: checkpoint.pt, or the run / checkpoints/<name> directory holding it")
     ap.add_argument("--env", required=True, choices=KINDS, help="terrain to evaluate on")
     ap.add_argument("--piles", type=int, default=600, help="Np (E4 ignores it: one fixed course)")
     ap.add_argument("--episodes", type=int, default=100, help="random start/target pairs (default %(default)s)")

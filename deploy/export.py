@@ -135,7 +135,7 @@ def export_plan(checkpoint: str, env: str = "E3", piles: int = 600, seed: int = 
     from deploy.evaluate import build_context, episode_seed, validate
 
     torch.set_num_threads(1)
-    validate(checkpoint, env, piles, 1, feasibility, 1, max_steps)
+    checkpoint, _ = validate(checkpoint, env, piles, 1, feasibility, 1, max_steps)
     ctx = build_context(checkpoint, env, piles, feasibility, max_steps)
     reset_seed = episode_seed(seed, episode)
     mdp = ctx["mdp"]

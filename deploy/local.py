@@ -34,7 +34,7 @@ import time
 
 from common import protocol as P
 from common.bus import free_endpoint, router
-from common.config import BusConfig, TrainConfig
+from common.config import BusConfig, TrainConfig, piles_arg, piles_text
 from deploy.progress import fmt_eta
 from deploy.procs import Child, stop_in_order
 
@@ -51,7 +51,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="envs each actor steps; inference is batched over those waiting (default %(default)s)")
     p.add_argument("--total-steps", type=int, default=200_000, help="env steps to train on (default %(default)s)")
     p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"], help="terrain (default %(default)s)")
-    p.add_argument("--piles", type=int, default=d.n_piles, help="piles per field, Np (default %(default)s)")
+    p.add_argument("--piles", type=piles_arg, default=str(d.n_piles), metavar="NP[,NP...]",
+                   help="piles per field, Np; several (400,500,600): each episode draws one (default %(default)s)")
     p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"],
                    help="tfm: endpoint check + NLP on the worker pool; kinematic: endpoint check only, no workers")
     p.add_argument("--certificate", action=argparse.BooleanOptionalAction, default=d.certificate,
@@ -69,6 +70,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="env steps per PPO update (default %(default)s)")
     p.add_argument("--max-policy-lag", type=int, default=2,
                    help="frames acted with weights older than this many versions are dropped (default %(default)s)")
+    p.add_argument("--plan-every", type=int, default=d.plan_every,
+                   help="updates between TensorBoard plan pictures of the deterministic policy (0: none; "
+                        "default %(default)s)")
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
                    help="PPO updates between checkpoints (default %(default)s)")
     p.add_argument("--max-episode-steps", type=int, default=0, help="episode cap (0: the environment's 300)")
@@ -81,7 +85,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="PolicyConfig / PPOConfig overrides for the learner and actors, as deploy.serial's")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     a = p.parse_args(argv)
-    a.name = a.name or f"{a.env}_{a.feasibility}_{a.piles}_s{a.seed}"
+    a.name = a.name or f"{a.env}_{a.feasibility}_{piles_text(a.piles).replace(',', '-')}_s{a.seed}"
     a.run = re.sub(r"[^A-Za-z0-9_.-]", "_", a.name)
     a.logdir = os.path.abspath(a.logdir)
     if a.actors < 1:
@@ -100,11 +104,11 @@ def make_children(a: argparse.Namespace, endpoint: str) -> list[Child]:
     run_dir = os.path.join(a.logdir, a.name)
     logs = os.path.join(run_dir, "logs")
     common = ["--endpoint", endpoint, "--run", a.run]
-    env = ["--env", a.env, "--piles", str(a.piles), "--feasibility", a.feasibility]
+    env = ["--env", a.env, "--piles", piles_text(a.piles), "--feasibility", a.feasibility]
     cert = [] if a.certificate else ["--no-certificate"]
     learner = ["learner.learner", *common, *env, "--total-steps", str(a.total_steps), "--logdir", a.logdir,
                "--name", a.name, "--seed", str(a.seed), "--frames-per-batch", str(a.frames_per_batch),
-               "--max-policy-lag", str(a.max_policy_lag), "--checkpoint-every", str(a.checkpoint_every),
+               "--max-policy-lag", str(a.max_policy_lag), "--checkpoint-every", str(a.checkpoint_every), "--plan-every", str(a.plan_every),
                "--threads", str(a.learner_threads)]
     learner += ["--resume"] * a.resume
     over = ["--set", *a.set] if a.set else []

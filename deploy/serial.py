@@ -28,9 +28,11 @@ from dataclasses import asdict
 
 import torch
 
-from common.config import PolicyConfig, PPOConfig, TFMConfig, TrainConfig, parse_overrides
+from common.config import (PolicyConfig, PPOConfig, TFMConfig, TrainConfig, env_piles, parse_overrides, piles_arg,
+                           piles_text)
 from learner.metrics import RunningEpisodes, batch_stats, episode_records, write_scalars
 from deploy.progress import fmt_eta
+from learner.plan_view import PlanView, log_plan
 from learner.ppo import PPOLearner, count_fields
 
 
@@ -38,7 +40,8 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     d = TrainConfig()
     p = argparse.ArgumentParser(prog="python -m deploy.serial", description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"], help="terrain (default %(default)s)")
-    p.add_argument("--piles", type=int, default=d.n_piles, help="piles per field, Np (default %(default)s)")
+    p.add_argument("--piles", type=piles_arg, default=str(d.n_piles), metavar="NP[,NP...]",
+                   help="piles per field, Np; several (400,500,600): each episode draws one (default %(default)s)")
     p.add_argument("--total-steps", type=int, default=d.total_steps, help="env steps to train on (default %(default)s)")
     p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"],
                    help="tfm: endpoint check + NLP in process; kinematic: endpoint check only (default %(default)s)")
@@ -52,6 +55,9 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
                    help="env steps per PPO update, a multiple of --num-envs (default %(default)s)")
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
                    help="PPO updates between checkpoints (default %(default)s)")
+    p.add_argument("--plan-every", type=int, default=d.plan_every,
+                   help="updates between TensorBoard plan pictures of the deterministic policy (0: none; "
+                        "default %(default)s)")
     p.add_argument("--max-episode-steps", type=int, default=d.max_episode_steps,
                    help="episode cap (0: the environment's default, 300)")
     p.add_argument("--parallel", action="store_true", help="step the environments in worker processes")
@@ -70,14 +76,16 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
         p.error("--frames-per-batch must be a multiple of --num-envs")
     cfg = TrainConfig(
         env=a.env,
-        n_piles=a.piles,
+        n_piles=max(a.piles),
+        piles_draw=env_piles(a.piles)["piles_draw"],
         feasibility=a.feasibility,
         total_steps=a.total_steps,
         num_envs=a.num_envs,
         frames_per_batch=a.frames_per_batch,
         checkpoint_every=a.checkpoint_every,
+        plan_every=a.plan_every,
         logdir=a.logdir,
-        name=a.name or f"{a.env}_{a.feasibility}_{a.piles}_s{a.seed}",
+        name=a.name or f"{a.env}_{a.feasibility}_{piles_text(a.piles).replace(',', '-')}_s{a.seed}",
         seed=a.seed,
         resume=a.resume,
         max_episode_steps=a.max_episode_steps,
@@ -95,7 +103,8 @@ def make_envs(cfg: TrainConfig, seed: int, parallel: bool = False):
     over = {"max_steps": cfg.max_episode_steps} if cfg.max_episode_steps else {}
     over["tfm"] = TFMConfig(certificate=cfg.certificate)
     fns = [
-        functools.partial(make_env, cfg.env, cfg.n_piles, seed=seed * 7919 + i, feasibility=cfg.feasibility, **over)
+        functools.partial(make_env, cfg.env, seed=seed * 7919 + i, feasibility=cfg.feasibility,
+                          **env_piles(cfg.piles_draw or cfg.n_piles), **over)
         for i in range(cfg.num_envs)
     ]
     if parallel:
@@ -178,6 +187,7 @@ def run(cfg: TrainConfig, args: argparse.Namespace | None = None) -> dict:
     )
     writer = SummaryWriter(run_dir)
     episodes = RunningEpisodes(100)
+    plan = PlanView(cfg.env, cfg.n_piles, cfg.feasibility, cfg.max_episode_steps)
 
     def save():
         learner.save(ckpt_path, extra={"counters": dict(counters), "train": asdict(cfg)})
@@ -223,6 +233,8 @@ def run(cfg: TrainConfig, args: argparse.Namespace | None = None) -> dict:
                     )
                 if cfg.checkpoint_every and learner.updates % cfg.checkpoint_every == 0:
                     save()
+                if cfg.plan_every and learner.updates % cfg.plan_every == 0:
+                    log_plan(plan, writer, int(counters["env_steps"]), learner.actor)
                 if intr.requested:
                     break
                 t_collect = time.perf_counter()

@@ -59,5 +59,23 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> None:
             os.remove(tmp)
 
 
+FILE = "checkpoint.pt"
+
+
+def resolve(path: str | os.PathLike) -> str:
+    """A checkpoint file from a file path or a run / shipped-checkpoint directory holding FILE. Raises
+    FileNotFoundError naming what was looked for."""
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        inner = os.path.join(path, FILE)
+        if not os.path.isfile(inner):
+            raise FileNotFoundError(f"checkpoint not found: {path} is a directory without {FILE}")
+        return inner
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    return path
+
+
 def load(path: str | os.PathLike) -> dict[str, Any]:
-    return torch.load(os.fspath(path), map_location="cpu", weights_only=True)
+    """A checkpoint (a file, or a directory holding FILE) as its dict of tensors."""
+    return torch.load(resolve(path), map_location="cpu", weights_only=True)

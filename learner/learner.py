@@ -45,7 +45,8 @@ from dataclasses import asdict
 import torch
 
 from common import protocol as P
-from common.config import BusConfig, PolicyConfig, PPOConfig, TrainConfig
+from common.config import BusConfig, PolicyConfig, PPOConfig, TrainConfig, env_piles, piles_arg, piles_text
+from learner.plan_view import PlanView, log_plan
 
 LEARNER_ID = "learner"
 
@@ -150,7 +151,7 @@ class Telemetry:
         self.workers_alive: set[str] = set()
         self.actors: dict[str, tuple[float, dict]] = {}  # id → (receipt time, latest values)
         self.workers: dict[str, tuple[float, dict]] = {}
-        self._steps: dict[str, deque] = {}  # actor id → (receipt time, env steps so far) of recent reports
+        self._steps: dict[str, deque] = {}  # actor id → (send time, env steps so far) of recent reports
         self._win = defaultdict(float)
         self._p50: list[float] = []
         self._p95: list[float] = []
@@ -189,10 +190,11 @@ class Telemetry:
             elif m.role == "actor":
                 self.actors[m.id] = (now, m.values)
                 hist = self._steps.setdefault(m.id, deque())
-                if isinstance(m.values.get("env_steps"), (int, float)):
-                    hist.append((now, float(m.values["env_steps"])))
-                while len(hist) > 1 and hist[0][0] < now - ENV_RATE_WINDOW:
-                    hist.popleft()
+                sent = float(m.time) if isinstance(m.time, (int, float)) and math.isfinite(m.time) else now
+                if isinstance(m.values.get("env_steps"), (int, float)) and (not hist or sent > hist[-1][0]):
+                    hist.append((sent, float(m.values["env_steps"])))  # the sender's clock: reports that queued
+                while len(hist) > 1 and hist[0][0] < sent - ENV_RATE_WINDOW:  # while the learner was busy
+                    hist.popleft()  # arrive together but were sent a second apart
 
     def fresh(self, table: dict, age: float = 3.0) -> list[dict]:
         now = time.monotonic()
@@ -268,7 +270,8 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     p.add_argument("--run", default=b.run, help="run name (key prefix hexapod/<run>/)")
     p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"],
                    help="terrain the actors step (recorded in config.json; default %(default)s)")
-    p.add_argument("--piles", type=int, default=d.n_piles, help="piles per field, Np (default %(default)s)")
+    p.add_argument("--piles", type=piles_arg, default=str(d.n_piles), metavar="NP[,NP...]",
+                   help="piles per field, Np; several (400,500,600): each episode draws one (default %(default)s)")
     p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"],
                    help="how the actors decide transitions (recorded; default %(default)s)")
     p.add_argument("--total-steps", type=int, default=d.total_steps,
@@ -281,6 +284,9 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
                    help="env steps per PPO update (default %(default)s)")
     p.add_argument("--max-policy-lag", type=int, default=2,
                    help="drop segments acted with weights more than this many versions old")
+    p.add_argument("--plan-every", type=int, default=d.plan_every,
+                   help="updates between TensorBoard plan pictures of the deterministic policy (0: none; "
+                        "default %(default)s)")
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
                    help="PPO updates between checkpoints (default %(default)s)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
@@ -293,9 +299,9 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     p.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
     a = p.parse_args(argv)
     P.keys.rollouts(a.run)
-    cfg = TrainConfig(env=a.env, n_piles=a.piles, feasibility=a.feasibility, total_steps=a.total_steps,
-                      frames_per_batch=a.frames_per_batch, checkpoint_every=a.checkpoint_every, logdir=a.logdir,
-                      name=a.name or f"{a.env}_{a.feasibility}_{a.piles}_s{a.seed}", seed=a.seed, resume=a.resume)
+    cfg = TrainConfig(env=a.env, n_piles=max(a.piles), piles_draw=env_piles(a.piles)["piles_draw"], feasibility=a.feasibility, total_steps=a.total_steps,
+                      frames_per_batch=a.frames_per_batch, checkpoint_every=a.checkpoint_every, plan_every=a.plan_every, logdir=a.logdir,
+                      name=a.name or f"{a.env}_{a.feasibility}_{piles_text(a.piles).replace(',', '-')}_s{a.seed}", seed=a.seed, resume=a.resume)
     return cfg, a
 
 
@@ -364,6 +370,7 @@ class LearnerProcess:
         self.buffer = SegmentBuffer(cfg.frames_per_batch, a.max_policy_lag)
         self.episodes, self.clock = RunningEpisodes(100), SteadyClock()
         self.writer = SummaryWriter(self.run_dir)
+        self.plan = PlanView(cfg.env, cfg.n_piles, cfg.feasibility) if cfg.plan_every else None  # built lazily
         self.t0, self.wall0 = time.monotonic(), float(self.counters["wall"])
         self.t_metrics, self.last_lag = 0.0, float("nan")
         # subscribers before the weights queryable: an actor that got weights finds the learner listening
@@ -424,6 +431,8 @@ class LearnerProcess:
               f"rew {ep.reward:.1f}", flush=True)
         if self.cfg.checkpoint_every and self.learner.updates % self.cfg.checkpoint_every == 0:
             self.save()
+        if self.plan is not None and self.learner.updates % self.cfg.plan_every == 0:
+            log_plan(self.plan, self.writer, step, self.learner.actor)
 
     def save(self) -> None:
         self.counters["wall"] = self.wall0 + time.monotonic() - self.t0

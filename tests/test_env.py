@@ -78,14 +78,20 @@ def test_truncation_at_max_steps(mdp):
     assert st.truncated and not st.terminated
 
 
-def test_foothold_selection_picks_kth_nearest(mdp):
-    """Around swing leg 2's box centre, piles at known distances 10, 20, ..., 60 mm: k picks ⌊n_p (k+1)/2⌋."""
+def _row_of_piles(mdp):
+    """Around swing leg 2's box centre, piles at known distances 10, 20, ..., 60 mm along y (its radial axis:
+    the box is 2 × 23.8 mm deep there, so the foot pile and the 10 and 20 mm ones are inside, the rest not)."""
     com = np.array([0.6, 0.6, 0.088])
     leg = TRIPODS[1][0]
     centre = mdp.robot.box_center_world([leg], com, np.zeros(3))[0]
-    # Distances from the box centre: the foot pile itself (0 mm) then 10..60 mm along y.
     extra = [[centre[0], centre[1] + 0.01 * (i + 1), 0.0] for i in range(6)]
-    s = hand_state(mdp, extra_piles=extra)
+    return leg, hand_state(mdp, extra_piles=extra)
+
+
+def test_foothold_selection_picks_kth_nearest():
+    """The literal eq. (3) (selector_mapping "all"): k picks the ⌊n_p (k+1)/2⌋-th nearest."""
+    mdp = PileMDP(EnvConfig(selector_mapping="all"))
+    leg, s = _row_of_piles(mdp)
     n_p = CFG.n_candidates
     for k in (-1.0, -0.61, -0.2, 0.0, 0.39, 0.999, 1.0):
         a = np.zeros(8)
@@ -94,6 +100,18 @@ def test_foothold_selection_picks_kth_nearest(mdp):
         rank = min(int(np.floor(n_p * (k + 1) / 2)), n_p - 1)
         expected = [leg] + list(range(6, 12))  # pile index of rank 0 (the foot pile), 1, 2, ...
         assert p.swing_piles[0] == expected[rank], (k, rank)
+
+
+def test_reachable_mapping_never_picks_a_pile_outside_the_box(mdp):
+    """selector_mapping "reachable" (the default): k ranges over the candidates inside the box, here the foot pile
+    and the 10 and 20 mm ones, so every k gives a foothold the endpoint check accepts."""
+    leg, s = _row_of_piles(mdp)
+    for k, rank in ((-1.0, 0), (-0.4, 0), (-0.3, 1), (0.3, 1), (0.34, 2), (1.0, 2)):
+        a = np.zeros(8)
+        a[5] = k
+        p = mdp.propose(s, a)
+        assert p.swing_piles[0] == [leg, 6, 7][rank], (k, rank)
+        assert mdp.robot.in_box(leg, p.request.swing_feet[0], p.com, p.euler)
 
 
 def test_feasible_step_swaps_tripods_and_moves_feet(mdp):
@@ -249,7 +267,7 @@ def test_stance_projection_shortens_the_move_to_the_box_edge(mdp):
     t_more = t + 2.0**-STANCE_BISECTIONS * 1.01
     u_more = np.abs(mdp.robot.box_coords(legs, s.feet[legs], s.com + full * t_more, p.euler)).max()
     assert u <= 1.0 < u_more
-    raw = PileMDP(EnvConfig(stance_projection=False)).propose(s, a)
+    raw = PileMDP(EnvConfig(stance_projection=False, reach_projection=False)).propose(s, a)
     np.testing.assert_allclose(raw.com - s.com, full)
 
 

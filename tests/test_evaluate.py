@@ -55,8 +55,8 @@ def checkpoint():
 @pytest.fixture(scope="module")
 def walk():
     """(cfg, D, n, rows): the straight walk with an always-accept checker reaches the target area after
-    n = ceil((D - radius) / step) steps, D the start–target distance (full steps: no stance projection)."""
-    cfg = EnvConfig(kind="E1", n_piles=400, stance_projection=False)
+    n = ceil((D - radius) / step) steps, D the start–target distance (full steps: no stance or reach projection)."""
+    cfg = EnvConfig(kind="E1", n_piles=400, stance_projection=False, reach_projection=False)
     mdp = PileMDP(cfg)
     state = mdp.reset(ev.episode_seed(0, 0))
     d, step = state.episode.start_target_dist, cfg.max_dcom_xy
@@ -86,6 +86,7 @@ def test_straight_walk_by_hand(walk):
     assert row["aes"] == pytest.approx(n / (d * 1e3))
     assert row["final_dist_mm"] == pytest.approx((d - n * step) * 1e3, abs=1e-3)
     assert row["reasons"] == {"ok": n}
+    assert (row["outcome"], row["stuck_reason"]) == ("success", None)
     # the alternating full check passes the 1st, 3rd, ... accepted transition
     assert (row["tfm_checked"], row["tfm_feasible"]) == (n, math.ceil(n / 2))
     assert row["tfm_reasons"] == ({"dynamics": n // 2} if n > 1 else {})
@@ -96,6 +97,7 @@ def test_rejected_episode_by_hand(stuck):
     assert (row["steps"], row["accepted"], row["success"]) == (7, 0, False)
     assert row["reward"] == pytest.approx(7 * (cfg.reward_kinematic - 1.0))  # distance term stays -1
     assert row["reasons"] == {"kinematic_end": 7}
+    assert (row["outcome"], row["stuck_reason"], row["stuck_from"]) == ("stuck", "kinematic_end", 0)
     assert (row["tfm_checked"], row["tfm_feasible"]) == (0, 0)
 
 
@@ -111,6 +113,8 @@ def test_aggregate_by_hand(walk, stuck):
     assert agg["mean_steps"] == total / 2
     assert agg["acceptance"] == pytest.approx(n / total)
     assert agg["reasons"] == pytest.approx({"kinematic_end": 7 / total, "ok": n / total})
+    assert agg["outcomes"] == {"success": 0.5, "stuck": 0.5, "boundary": 0.0, "wandering": 0.0}
+    assert agg["stuck_reasons"] == {"kinematic_end": 1}
     assert agg["ATR"] == pytest.approx(math.ceil(n / 2) / n)  # pooled over accepted transitions
     assert agg["ATR_episode"] == (0.0 if n > 1 else 1.0)
     # without a full check (TFM-evaluated policies) ATR is undefined
@@ -124,7 +128,7 @@ KEYS = {"episodes", "AER", "AES", "AES_success", "ASR", "ATR", "mean_steps", "ac
 
 def test_cli_writes_results(checkpoint, tmp_path, capsys):
     out = tmp_path / "results.json"
-    argv = ["--checkpoint", checkpoint, "--env", "E1", "--piles", "400", "--episodes", "3", "--seed", "3",
+    argv = ["--checkpoint", os.path.dirname(checkpoint), "--env", "E1", "--piles", "400", "--episodes", "3", "--seed", "3",
             "--feasibility", "kinematic", "--workers", "1", "--max-steps", "6", "--out", str(out)]
     assert ev.main(argv) == 0
     captured = capsys.readouterr()
@@ -135,6 +139,9 @@ def test_cli_writes_results(checkpoint, tmp_path, capsys):
     assert all(r["steps"] <= 6 and r["tfm_checked"] == r["accepted"] for r in data["episodes"])
     assert agg["ATR"] is None or 0.0 <= agg["ATR"] <= 1.0
     assert data["config"]["feasibility"] == "kinematic" and data["config"]["max_steps"] == 6
+    assert data["config"]["checkpoint"] == os.path.abspath(checkpoint)  # the directory resolved to its file
+    assert sum(agg["outcomes"].values()) == pytest.approx(1.0) and set(agg["outcomes"]) == set(ev.OUTCOMES)
+    assert all(r["outcome"] in ev.OUTCOMES for r in data["episodes"])
     assert "3/3 episodes" in captured.err
 
 
@@ -155,6 +162,8 @@ def test_bad_input_exits_2(checkpoint, tmp_path, capsys):
     out = str(tmp_path / "r.json")
     assert ev.main(["--checkpoint", str(tmp_path / "missing.pt"), "--env", "E1", "--out", out]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
+    assert ev.main(["--checkpoint", str(tmp_path), "--env", "E1", "--out", out]) == 2
+    assert "directory without checkpoint.pt" in capsys.readouterr().err
     (tmp_path / "junk.pt").write_text("not a checkpoint")
     assert ev.main(["--checkpoint", str(tmp_path / "junk.pt"), "--env", "E1", "--out", out]) == 2
     assert "not a readable PPO checkpoint" in capsys.readouterr().err

@@ -222,6 +222,13 @@ def test_env_rate_comes_from_step_totals_not_the_last_second(monkeypatch):
     assert tele.env_steps_rate() == pytest.approx(200.0)  # 800 steps in 4 s, though the last report said 0
     clock[0] = 120.0
     assert tele.env_steps_rate() == 0.0  # a silent actor no longer counts
+    # reports that queued while the learner was busy (a resume, a long update) arrive in one drain: the rate
+    # comes from the times they were sent, not from one receipt instant (it read 700,000 steps/s)
+    for t, steps in ((121.0, 1000), (122.0, 1300), (123.0, 1600)):
+        tele.fifo.put(("m", P.encode(P.Metrics("actor", "a0", t, {"env_steps": steps, "env_steps_s": 0.0}))))
+    clock[0] = 123.5
+    tele.drain()
+    assert tele.env_steps_rate() == pytest.approx(300.0)
 
 
 def test_segments_beyond_max_lag_are_dropped(tfm):

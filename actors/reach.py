@@ -1,0 +1,99 @@
+"""Reachability of the next tripod step: which body moves leave every swing leg a pile inside its box.
+
+A rejected step leaves the state unchanged, so a deterministic policy whose move leaves some swing leg without a
+pile in its kinematic box (eq. 7) proposes the same unreachable foothold until the episode cap (issue 16: every
+failed evaluation episode of the first shipped policies). `ReachSearch` answers, for one state and a set of
+candidate body moves at once, which moves keep the stance feet inside their boxes, the CoM inside the field and
+at least one pile inside every swing leg's box at the end pose. `PileMDP` uses it to repair a move that fails
+(EnvConfig.reach_projection); bench.reach uses it to measure the ceiling of a terrain (how often no move works).
+
+All checks are the endpoint rows of the TFM (feasibility_workers.tfm.endpoint_check) evaluated for many poses
+in one vectorised pass; the TFM still decides every proposal.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.robot import Hexapod, euler_to_matrix
+from common.terrain import Terrain
+
+GRID_XY = np.linspace(-1.0, 1.0, 9)
+"""ΔCoM x and y of the search grid, in action units (fractions of EnvConfig.max_dcom_xy): 10 mm apart."""
+GRID_Z = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
+"""ΔCoM z of the search grid, in action units."""
+SHRINK = (0.75, 0.5, 0.25, 0.0)
+"""Fractions of the proposed move tried before the grid (the policy's own direction, shortened)."""
+POOL = 48
+"""Piles per swing leg considered: the horizontally nearest to its box centre at the current pose (a box
+half-length, 91 mm, plus the longest move, 57 mm, holds ~25 piles of a 600-pile field)."""
+
+
+class ReachSearch:
+    """Vectorised endpoint kinematics of one state over many body moves."""
+
+    def __init__(self, robot: Hexapod, scale: np.ndarray):
+        self.robot = robot
+        self.scale = np.asarray(scale, dtype=float)  # action units → (dx, dy, dz, droll, dpitch)
+        gx, gy, gz = np.meshgrid(GRID_XY, GRID_XY, GRID_Z, indexing="ij")
+        self.grid = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)  # (G, 3) action units
+
+    def ok(self, terrain: Terrain, stance_legs, stance_feet, swing_legs, pools, com, euler) -> np.ndarray:
+        """(M,) bool for poses com (M, 3) at one attitude `euler` (3,): stance feet inside their boxes, CoM in the
+        field, every swing leg with a pile of its pool (pools (3, K) pile indices) inside its box.
+
+        At a fixed attitude a box coordinate is affine in the CoM, u = A p − A r − o with A = B R_leg Rᵀ, so all
+        poses cost one broadcast subtraction."""
+        r_t = euler_to_matrix(euler).T
+        a_st = self.robot._box_lin[stance_legs] @ r_t  # (3, 3, 3)
+        a_sw = self.robot._box_lin[swing_legs] @ r_t
+        st = (np.einsum("lab,lb->la", a_st, stance_feet) - self.robot._box_off[stance_legs])[None] \
+            - np.einsum("lab,mb->mla", a_st, com)  # (M, 3, 3)
+        good = np.all(np.abs(st) <= 1.0, axis=(1, 2))
+        ap = np.einsum("lab,lkb->lka", a_sw, terrain.piles[pools]) - self.robot._box_off[swing_legs][:, None]
+        ar = np.einsum("lab,mb->mla", a_sw, com)  # (M, 3, 3)
+        lo, hi = ar.min(axis=0), ar.max(axis=0)  # a pile outside [lo − 1, hi + 1] is inside at no pose
+        for leg in range(len(swing_legs)):
+            near = ap[leg][np.all((ap[leg] >= lo[leg] - 1.0) & (ap[leg] <= hi[leg] + 1.0), axis=1)]  # (K', 3)
+            good &= np.any(np.all(np.abs(near[None] - ar[:, leg, None, :]) <= 1.0, axis=-1), axis=-1)
+        x0, x1, y0, y1 = terrain.bounds
+        good &= (com[:, 0] >= x0) & (com[:, 0] <= x1) & (com[:, 1] >= y0) & (com[:, 1] <= y1)
+        return good
+
+    def pools(self, terrain: Terrain, swing_legs, com, euler) -> np.ndarray:
+        centres = self.robot.box_center_world(swing_legs, com, euler)
+        k = min(POOL, terrain.n)
+        d = np.sum((terrain.piles[None, :, :2] - centres[:, None, :2]) ** 2, axis=-1)
+        return np.argpartition(d, k - 1, axis=1)[:, :k] if k < terrain.n else np.tile(np.arange(terrain.n), (3, 1))
+
+    def candidate_moves(self, d: np.ndarray) -> list[np.ndarray]:
+        """Groups of moves (M, 5) in physical units, tried in order: the proposed move shortened (SHRINK); the
+        grid with d's attitude change; the grid with none. Within a group, nearest to d (action units) first."""
+        a = d / self.scale
+        order = np.argsort(np.sum((self.grid - a[:3]) ** 2, axis=1), kind="stable")
+        grid = self.grid[order]
+        return [np.array(SHRINK)[:, None] * d[None],
+                np.hstack([grid, np.broadcast_to(a[3:], (len(grid), 2))]) * self.scale,
+                np.hstack([grid, np.zeros((len(grid), 2))]) * self.scale]
+
+    def repair(self, terrain: Terrain, state, d: np.ndarray) -> np.ndarray | None:
+        """`d` if every swing leg can reach a pile after it, else the first move of `candidate_moves` after which
+        they can; None if none can (the state is trapped for this search)."""
+        for moves in [d[None]] + self.candidate_moves(d):
+            hit = np.flatnonzero(self.feasible(terrain, state, moves))
+            if len(hit):
+                return moves[hit[0]]
+        return None
+
+    def feasible(self, terrain: Terrain, state, moves: np.ndarray) -> np.ndarray:
+        """(M,) bool of `ok` for the state moved by each of moves (M, 5)."""
+        pools = self.pools(terrain, state.swing_legs, state.com, state.euler)
+        stance_feet = state.feet[state.stance_legs]
+        out = np.zeros(len(moves), dtype=bool)
+        attitudes, group = np.unique(moves[:, 3:5], axis=0, return_inverse=True)
+        for g, att in enumerate(attitudes):  # a handful: the shrunk moves' and the grid's two
+            rows = np.flatnonzero(group.ravel() == g)
+            euler = state.euler + np.array([att[0], att[1], 0.0])
+            out[rows] = self.ok(terrain, state.stance_legs, stance_feet, state.swing_legs, pools,
+                                state.com[None] + moves[rows, :3], euler)
+        return out

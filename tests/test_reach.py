@@ -1,0 +1,130 @@
+"""Issue 16: a policy can no longer stall an episode by repeating an unreachable foothold; densities drawn per
+episode; fields beyond 600 piles; the reach search agrees with the box model it vectorises."""
+
+import numpy as np
+import pytest
+
+from actors.env import make_checker
+from actors.episode import record_episode
+from actors.mdp import PileMDP
+from common.config import EnvConfig, env_piles
+from deploy import evaluate as ev
+
+
+def farthest_candidate(obs, state):
+    """Straight at the target, full speed, and always the last of the n_p candidates (k = +1): outside the
+    swing box whenever fewer than n_p piles are inside, which on E1 is nearly always."""
+    to = state.episode.target - state.com[:2]
+    return np.concatenate([to / np.linalg.norm(to), [0.0, 0.0, 0.0], np.ones(3)])
+
+
+@pytest.mark.parametrize("literal", [True, False])
+def test_a_policy_repeating_an_unreachable_foothold_no_longer_stalls(literal):
+    """Literal reading (reach_projection off, selector over all n_p): the endpoint check rejects the same
+    proposal until the cap and the taxonomy says "stuck". Default: the selector lands inside the box, a move
+    that leaves a leg without a pile is repaired, and the episodes walk."""
+    over = dict(reach_projection=False, selector_mapping="all") if literal else {}
+    cfg = EnvConfig(kind="E1", n_piles=600, feasibility="kinematic", max_steps=60, **over)
+    mdp, check = PileMDP(cfg), make_checker(cfg)
+    rows = [ev.episode_metrics(record_episode(mdp, mdp.reset(ev.episode_seed(9, i)), farthest_candidate, check))
+            for i in range(4)]
+    if literal:
+        assert [r["outcome"] for r in rows] == ["stuck"] * 4
+        assert {r["stuck_reason"] for r in rows} == {"swing_unreachable"}
+    else:
+        assert all(r["outcome"] in ("success", "wandering") for r in rows), rows
+        assert all(r["accepted"] >= 0.9 * r["steps"] for r in rows), [(r["accepted"], r["steps"]) for r in rows]
+        assert any(r["success"] for r in rows)
+
+
+def test_repair_replaces_a_move_that_strands_a_swing_leg():
+    """From a start where the proposed move leaves some swing leg without a pile, the repaired move is the
+    nearest candidate of the search after which every swing leg has one (checked with the scalar box model)."""
+    mdp = PileMDP(EnvConfig(kind="E2", n_piles=400))
+    found = 0
+    for seed in range(40):
+        s = mdp.reset(seed)
+        terrain = s.episode.terrain
+        for d in mdp.reach.candidate_moves(np.zeros(5))[1][::40]:  # a spread of grid moves
+            if mdp.reach.feasible(terrain, s, d[None])[0]:
+                continue
+            fixed = mdp.reach.repair(terrain, s, d)
+            if fixed is None:
+                continue
+            found += 1
+            com, euler = s.com + fixed[:3], s.euler + np.array([fixed[3], fixed[4], 0.0])
+            assert np.all(np.abs(mdp.robot.box_coords(s.stance_legs, s.feet[s.stance_legs], com, euler)) <= 1)
+            for leg in s.swing_legs:
+                u = mdp.robot.box_coords(np.full(terrain.n, leg), terrain.piles, com, euler)
+                assert np.any(np.all(np.abs(u) <= 1, axis=1)), (seed, leg)
+    assert found >= 10
+
+
+def test_reach_search_agrees_with_the_box_model():
+    mdp = PileMDP(EnvConfig(kind="E3"))
+    rng = np.random.default_rng(1)
+    for seed in range(5):
+        s = mdp.reset(seed)
+        terrain = s.episode.terrain
+        moves = rng.uniform(-1, 1, (60, 5)) * mdp.scale
+        moves[:, 3:] = moves[0, 3:]  # one attitude group and a second below
+        moves[30:, 3:] = 0.0
+        got = mdp.reach.feasible(terrain, s, moves)
+        pools = mdp.reach.pools(terrain, s.swing_legs, s.com, s.euler)
+        for m, ok in zip(moves, got):
+            com, euler = s.com + m[:3], s.euler + np.array([m[3], m[4], 0.0])
+            stance = np.all(np.abs(mdp.robot.box_coords(s.stance_legs, s.feet[s.stance_legs], com, euler)) <= 1)
+            swing = all(np.any(np.all(np.abs(mdp.robot.box_coords(np.full(pools.shape[1], leg),
+                                                                  terrain.piles[pool], com, euler)) <= 1, axis=1))
+                        for leg, pool in zip(s.swing_legs, pools))
+            assert ok == (stance and swing and terrain.contains(com))
+        assert 0 < got.sum() < len(got)
+
+
+def test_density_draw_covers_every_np_and_is_seeded():
+    mdp = PileMDP(EnvConfig(kind="E2", **env_piles((400, 500, 600))))
+    counts = [mdp.reset(seed).episode.terrain.n for seed in range(30)]
+    assert set(counts) == {400, 500, 600}
+    assert [mdp.reset(seed).episode.terrain.n for seed in range(5)] == counts[:5]
+    obs = mdp.observe(mdp.reset(0))
+    assert obs["piles"].shape == (600, 3) and obs["pile_mask"].sum() == counts[0]
+    assert env_piles(500) == {"n_piles": 500, "piles_draw": (), "max_piles": 600}
+
+
+def test_fields_beyond_600_piles_pad_to_their_size_and_run_through_the_policy():
+    """900 piles pad to 900 and run; 1200 do not fit 30 mm apart in the 1.2 m field and say so."""
+    import torch
+    from tensordict import TensorDict
+
+    from common.config import PolicyConfig, PPOConfig
+    from learner.ppo import PPOLearner
+
+    mdp = PileMDP(EnvConfig(kind="E1", **env_piles(900)))
+    obs = mdp.observe(mdp.reset(3))
+    assert obs["piles"].shape == (900, 3) and obs["pile_mask"].all()
+    with pytest.raises(ValueError, match="cannot place 1200 piles 30 mm apart"):  # refused, clearly
+        PileMDP(EnvConfig(kind="E1", **env_piles(1200))).reset(0)
+    actor = PPOLearner(PolicyConfig(), PPOConfig()).actor
+    td = TensorDict({k: torch.from_numpy(v).unsqueeze(0) for k, v in obs.items()}, batch_size=[1])
+    with torch.no_grad():
+        action = actor(td)["action"]
+    assert action.shape == (1, 8) and torch.isfinite(action).all()
+
+
+def test_plan_picture_reaches_tensorboard(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from torch.utils.tensorboard import SummaryWriter
+
+    from common.config import PolicyConfig, PPOConfig
+    from learner.plan_view import PlanView
+    from learner.ppo import PPOLearner
+
+    actor = PPOLearner(PolicyConfig(), PPOConfig()).actor
+    writer = SummaryWriter(str(tmp_path))
+    info = PlanView("E1", 400, "kinematic", max_steps=5).log(writer, 7, actor)
+    writer.close()
+    acc = EventAccumulator(str(tmp_path), size_guidance={"images": 0})
+    acc.Reload()
+    (img,) = acc.Images("plan/deterministic")
+    assert img.step == 7 and img.width > 300 and img.height > 300
+    assert acc.Scalars("plan/steps")[0].value == info["steps"] <= 5
