@@ -25,8 +25,11 @@ from common.transition import FeasibilityResult, Reason, TransitionRequest
 BOUNDARY = "boundary"
 REASON_CODES: tuple[str, ...] = ("ok", BOUNDARY) + tuple(r.value for r in Reason if r is not Reason.OK)
 """Integer code of every step outcome, as written in the observation's "reason" entry."""
+SELECTOR_MAPPINGS = ("reachable", "all")
 MAX_RESETS = 1000
 STANCE_BISECTIONS = 7
+SLIDE_FACE = 0.05
+"""A stance box face counts as met by the shortened move when the foot is within this (box units) of it."""
 """Resolution of the stance projection: 1/128 of the move (0.3 mm of a 40 mm step)."""
 CANDIDATE_POOL = 32
 """Box-metric candidates are ranked among this many horizontally nearest piles (a box half-length, 91 mm, holds
@@ -99,8 +102,8 @@ class PileMDP:
             raise ValueError(f"feasibility must be 'tfm' or 'kinematic', got {self.cfg.feasibility!r}")
         if self.cfg.candidate_metric not in ("box", "euclidean"):
             raise ValueError(f"candidate_metric must be 'box' or 'euclidean', got {self.cfg.candidate_metric!r}")
-        if self.cfg.selector_mapping not in ("reachable", "all"):
-            raise ValueError(f"selector_mapping must be 'reachable' or 'all', got {self.cfg.selector_mapping!r}")
+        if self.cfg.selector_mapping not in SELECTOR_MAPPINGS:
+            raise ValueError(f"selector_mapping must be one of {SELECTOR_MAPPINGS}, got {self.cfg.selector_mapping!r}")
         self.robot = robot or Hexapod(self.cfg.robot)
         c = self.cfg
         self.scale = np.array([c.max_dcom_xy, c.max_dcom_xy, c.max_dcom_z, c.max_datt, c.max_datt])
@@ -177,7 +180,7 @@ class PileMDP:
             raise ValueError(f"action must be 8 finite values, got {action!r}")
         d = a[:5] * self.scale
         if self.cfg.stance_projection:
-            d = d * self._stance_fraction(state, d)
+            d = self._stance_move(state, d)
         terrain, swing = state.episode.terrain, state.swing_legs
         com, euler = state.com + d[:3], state.euler + np.array([d[3], d[4], 0.0])
         if not terrain.contains(com):
@@ -189,8 +192,9 @@ class PileMDP:
                 com, euler = state.com + repaired[:3], state.euler + np.array([repaired[3], repaired[4], 0.0])
                 cands, inside = self._candidates_inside(terrain, swing, com, euler)
         picks = np.empty(3, dtype=np.int64)
+        mapping = self.cfg.selector_mapping
         for j, cand in enumerate(cands):
-            if self.cfg.selector_mapping == "reachable" and inside[j].any():
+            if mapping != "all" and inside[j].any():
                 cand = cand[inside[j]]
             k = min(int(np.floor(len(cand) * (a[5 + j] + 1.0) / 2.0)), len(cand) - 1)
             picks[j] = cand[k]
@@ -208,14 +212,17 @@ class PileMDP:
         u = self.robot.box_coords(np.repeat(legs, n_p), terrain.piles[cands.ravel()], com, euler)
         return cands, np.all(np.abs(u) <= 1.0, axis=1).reshape(cands.shape)
 
-    def _stance_fraction(self, state: State, d: np.ndarray) -> float:
+    def _stance_fraction(self, state: State, d: np.ndarray, base: np.ndarray | None = None) -> float:
         """The largest t in [0, 1] (bisection, 1/2^STANCE_BISECTIONS) with the stance feet inside their boxes
-        at the pose moved by t·d (see EnvConfig.stance_projection). t = 0 is the current pose, which is inside."""
+        at the pose moved by base + t·d (see EnvConfig.stance_projection); the pose moved by `base` (default: the
+        current pose) is inside."""
         legs, feet = state.stance_legs, state.feet[state.stance_legs]
+        base = np.zeros(5) if base is None else base
 
         def inside(t: float) -> bool:
-            com = state.com + t * d[:3]
-            euler = state.euler + t * np.array([d[3], d[4], 0.0])
+            m = base + t * d
+            com = state.com + m[:3]
+            euler = state.euler + np.array([m[3], m[4], 0.0])
             return bool(np.all(np.abs(self.robot.box_coords(legs, feet, com, euler)) <= 1.0))
 
         if inside(1.0):
@@ -225,6 +232,34 @@ class PileMDP:
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if inside(mid) else (lo, mid)
         return lo
+
+    def _stance_move(self, state: State, d: np.ndarray) -> np.ndarray:
+        """EnvConfig.stance_projection and stance_slide: d shortened to the stance boxes' edge, then the rest of
+        its CoM part slid along the box faces it met (their normals removed), at most twice more."""
+        t = self._stance_fraction(state, d)
+        move = d * t
+        if t >= 1.0 or not self.cfg.stance_slide:
+            return move
+        legs, feet = state.stance_legs, state.feet[state.stance_legs]
+        rest = np.zeros(5)
+        rest[:3] = (1.0 - t) * d[:3]  # the attitude change stays shortened
+        for _ in range(2):
+            euler = state.euler + np.array([move[3], move[4], 0.0])
+            u = self.robot.box_coords(legs, feet, state.com + move[:3], euler)  # (3, 3)
+            jac = -(self.robot._box_lin[legs] @ euler_to_matrix(euler).T)  # ∂u/∂com, (3, 3, 3)
+            du = jac @ rest[:3]
+            binding = (np.abs(u) > 1.0 - SLIDE_FACE) & (np.sign(u) * du > 0)
+            if not binding.any():
+                break
+            normals = (np.sign(u)[..., None] * jac)[binding]  # (k, 3) outward normals in CoM space
+            rest[:3] -= np.linalg.pinv(normals) @ (normals @ rest[:3])
+            if np.linalg.norm(rest[:3]) < 1e-6:
+                break
+            s = self._stance_fraction(state, rest, move)
+            move, rest = move + s * rest, (1.0 - s) * rest
+            if s >= 1.0:
+                break
+        return move
 
     def candidates(self, terrain: Terrain, legs, com, euler, n: int) -> np.ndarray:
         """The n piles "nearest" to each leg's box centre at pose (com, euler), nearest first, by

@@ -22,8 +22,10 @@ GRID_XY = np.linspace(-1.0, 1.0, 9)
 """ΔCoM x and y of the search grid, in action units (fractions of EnvConfig.max_dcom_xy): 10 mm apart."""
 GRID_Z = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
 """ΔCoM z of the search grid, in action units."""
-SHRINK = (0.75, 0.5, 0.25, 0.0)
-"""Fractions of the proposed move tried before the grid (the policy's own direction, shortened)."""
+SHRINK = (0.75, 0.5, 0.25)
+"""Fractions of the proposed move tried before the grid (the policy's own direction, shortened). Not 0: a zero
+move steps in place, and a deterministic policy then alternates between two states until the cap; the grid
+(nearest to the proposed move first) holds the zero move for when nothing nearer works."""
 POOL = 48
 """Piles per swing leg considered: the horizontally nearest to its box centre at the current pose (a box
 half-length, 91 mm, plus the longest move, 57 mm, holds ~25 piles of a 600-pile field)."""

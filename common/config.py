@@ -146,6 +146,12 @@ class EnvConfig:
     and the deterministic (mean-action) policy of the evaluation protocol then repeats a rejected action forever:
     E1/kinematic after 80k steps, 70 % success sampled vs 3 % deterministic (30 episodes). The TFM still checks
     everything, including the stance boxes along the motion."""
+    stance_slide: bool = True
+    """Not in the paper (issue 16). With stance_projection, the part of the move cut off at the stance boxes' edge
+    slides along the faces it met (the move less its components along their normals, at most twice), so one
+    blocked component no longer stops the whole move: a deterministic policy asking for (−13, −3) mm with a
+    stance foot at its box's radial face moved 0 mm and stepped in place until the cap (E2, 28 of 30 failed
+    episodes "wandering" with every step accepted). False: the shortening alone."""
     reach_projection: bool = True
     """Not in the paper (issue 16). After `stance_projection`, a body move after which some swing leg has no pile
     inside its box is replaced by the nearest move (in action units: the proposed move shortened, then a
