@@ -111,7 +111,8 @@ class PileMDP:
 
     # ----- reset (§4.2) ----------------------------------------------------------------------------------------
     def reset(self, seed: int) -> State:
-        """A new field, start and target drawn from `seed`; resampled until the initial stance is kinematic."""
+        """A new field, start and target drawn from `seed`; resampled until the initial stance is kinematic (and,
+        with reach_projection, until the first step is possible: some move gives every swing leg a pile)."""
         rng = np.random.default_rng(seed)
         c = self.cfg
         n_piles = int(rng.choice(c.piles_draw)) if c.piles_draw else c.n_piles
@@ -125,7 +126,8 @@ class PileMDP:
             start, target = rng.uniform(lo, hi), rng.uniform(lo, hi)
             pose = self._initial_pose(terrain, start)
             if pose is not None and np.linalg.norm(target - pose[0][:2]) >= max(c.min_start_target, c.target_radius):
-                break
+                if not c.reach_projection or self._can_step(terrain, pose):
+                    break
         else:
             raise RuntimeError(f"no kinematically valid start found in {MAX_RESETS} draws on {c.kind}")
         com, euler, feet = pose
@@ -146,6 +148,11 @@ class PileMDP:
         if np.any(np.abs(robot.box_coords(legs, feet[legs], com, euler)) > 1.0):
             return None
         return com, euler, feet
+
+    def _can_step(self, terrain: Terrain, pose) -> bool:
+        """Some move of the reach search gives every swing leg a pile: the start is not a trap."""
+        com, euler, feet = pose
+        return self.reach.repair(terrain, State(None, com, euler, feet, tripod=0), np.zeros(5)) is not None
 
     def _centre_stance(self, com, euler, feet, legs) -> np.ndarray:
         """Shift the CoM (least squares) so that the stance feet sit as near their box centres as they can.

@@ -102,6 +102,18 @@ def _cell(metric: str, cell: dict | None) -> str:
     return f"{ours} ({_fmt(metric, paper)})" if cell["paper"] else ours
 
 
+def _taxonomy(cell: dict | None) -> str:
+    """"success 95% · stuck 3% · wandering 2%" (shares of zero left out); — without a result."""
+    out = (cell or {}).get("ours") or {}
+    if "outcomes" not in out:
+        return "—"
+    parts = [f"{k} {100 * v:.0f}%" for k, v in out["outcomes"].items() if v > 0]
+    reasons = out.get("stuck_reasons") or {}
+    if reasons:
+        parts.append("stuck on " + ", ".join(f"{r} ×{n}" for r, n in sorted(reasons.items())))
+    return " · ".join(parts)
+
+
 def markdown(result: dict) -> str:
     c = result["config"]
     find = {(x["env"], x["piles"], x["trained"]): x for x in result["cells"]}
@@ -119,6 +131,12 @@ def markdown(result: dict) -> str:
         for metric in METRICS:
             row = [_cell(metric, find.get((e, piles, m))) for e, m in cols]
             lines.append(f"| {piles if metric == 'AER' else ''} | {metric} | " + " | ".join(row) + " |")
+    lines += ["", "## Failure taxonomy (share of episodes; deploy.evaluate's `outcomes`)", "",
+              "stuck: >= 20 consecutive rejections with one reason (or none accepted); wandering: the cap reached "
+              "while moving; boundary: stuck on leaving the field.", "",
+              "| Np | " + " | ".join(f"{e} {MODE_LABEL[m]}" for e, m in cols) + " |", "|---|" + "---|" * len(cols)]
+    for piles in PILES:
+        lines.append(f"| {piles} | " + " | ".join(_taxonomy(find.get((e, piles, m))) for e, m in cols) + " |")
     lines += ["", "## E4 (fixed course; the paper gives no numbers)", "",
               "| Metric | " + " | ".join(MODE_LABEL[m] for m in MODES) + " |", "|---|" + "---|" * len(MODES)]
     e4 = [find[("E4", None, m)] for m in MODES]
@@ -127,6 +145,7 @@ def markdown(result: dict) -> str:
     for metric in (*METRICS, "AES_success", "mean_steps", "acceptance"):
         ours = [find[("E4", None, m)]["ours"] for m in MODES]
         lines.append(f"| {metric} | " + " | ".join("—" if o is None else _fmt(metric, o[metric]) for o in ours) + " |")
+    lines.append("| outcomes | " + " | ".join(_taxonomy(x) for x in e4) + " |")
     if result["notes"]:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in result["notes"]]
     return "\n".join(lines) + "\n"

@@ -251,9 +251,10 @@ def test_box_metric_ranks_piles_inside_the_box_first(mdp):
     assert not mdp.robot.in_box(leg, terrain.piles[n - 2], com, np.zeros(3))
 
 
-def test_stance_projection_shortens_the_move_to_the_box_edge(mdp):
+def test_stance_projection_shortens_the_move_to_the_box_edge():
     """A full diagonal move would take a stance foot out of its box: with the projection the body moves along
     the same direction to the box edge (within 1/2^STANCE_BISECTIONS of the move), without it the whole way."""
+    mdp = PileMDP(EnvConfig(stance_slide=False))
     s = hand_state(mdp)
     a = np.array([1.0, 1.0, 0.5, 0.0, 0.0, -1, -1, -1])
     full = a[:3] * [CFG.max_dcom_xy, CFG.max_dcom_xy, CFG.max_dcom_z]
@@ -269,6 +270,37 @@ def test_stance_projection_shortens_the_move_to_the_box_edge(mdp):
     assert u <= 1.0 < u_more
     raw = PileMDP(EnvConfig(stance_projection=False, reach_projection=False)).propose(s, a)
     np.testing.assert_allclose(raw.com - s.com, full)
+
+
+def test_stance_slide_keeps_the_unblocked_part_of_the_move(mdp):
+    """The same diagonal move with stance_slide (the default): after the shortening the rest slides along the
+    face it met, so the body gets further, in a different direction, with the stance feet still inside."""
+    s = hand_state(mdp)
+    a = np.array([1.0, 1.0, 0.5, 0.0, 0.0, -1, -1, -1])
+    short = PileMDP(EnvConfig(stance_slide=False, reach_projection=False)).propose(s, a).com - s.com
+    slid = PileMDP(EnvConfig(reach_projection=False)).propose(s, a).com - s.com
+    legs = s.stance_legs
+    assert np.abs(mdp.robot.box_coords(legs, s.feet[legs], s.com + slid, np.zeros(3))).max() <= 1.0
+    assert np.linalg.norm(slid) > np.linalg.norm(short) + 1e-3
+    assert np.dot(slid, short) / (np.linalg.norm(slid) * np.linalg.norm(short)) < 1 - 1e-6
+    full = a[:3] * [CFG.max_dcom_xy, CFG.max_dcom_xy, CFG.max_dcom_z]
+    assert np.dot(slid, full) > np.dot(short, full)  # further along what was asked for
+
+
+def test_a_blocked_component_no_longer_stops_the_whole_move(mdp):
+    """A stance foot at its box's face: a move with a small component into the face and a large one along it.
+    The shortening alone keeps the body where it is; the slide moves it along the face."""
+    s = hand_state(mdp)
+    legs = s.stance_legs
+    # push the body until a stance foot meets a face, then ask for more of that plus a sideways move
+    push = np.array([0.0, 1.0, 0.0, 0.0, 0.0, -1, -1, -1])
+    s = mdp.commit(s, mdp.propose(s, push), ok()).state  # tripods swap: the new stance was the swing tripod
+    s = State(s.episode, s.com, s.euler, s.feet, tripod=1 - s.tripod)  # same stance feet again, now at a face
+    assert np.abs(mdp.robot.box_coords(legs, s.feet[legs], s.com, s.euler)).max() > 0.97
+    a = np.array([1.0, 0.3, 0.0, 0.0, 0.0, -1, -1, -1])
+    shortened = PileMDP(EnvConfig(stance_slide=False, reach_projection=False)).propose(s, a).com - s.com
+    slid = PileMDP(EnvConfig(reach_projection=False)).propose(s, a).com - s.com
+    assert np.linalg.norm(shortened) < 2e-3 < 0.02 < slid[0]
 
 
 def test_rejections_enter_the_observation_and_reset_on_acceptance(mdp):

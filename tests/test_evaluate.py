@@ -195,3 +195,21 @@ def test_ship_keeps_the_policy(tmp_path):
     full = ev.evaluate(str(run / "checkpoint.pt"), **kw)["episodes"]
     slim = ev.evaluate(str(tmp_path / "shipped" / "checkpoint.pt"), **kw)["episodes"]
     assert [r["reward"] for r in full] == [r["reward"] for r in slim]
+
+
+def test_table2_prints_the_failure_taxonomy(checkpoint, tmp_path):
+    """deploy.table2 on a root holding only E1 with TFM: its three cells evaluated, the taxonomy table filled
+    for them, every other cell "—" with a note."""
+    from deploy import table2
+
+    os.makedirs(tmp_path / "E1_tfm")
+    os.symlink(checkpoint, tmp_path / "E1_tfm" / "checkpoint.pt")
+    result = table2.run_grid(str(tmp_path), episodes=2, seed=4, workers=1, max_steps=5)
+    md = table2.markdown(result)
+    done = [c for c in result["cells"] if c["ours"] is not None]
+    assert [(c["env"], c["piles"]) for c in done] == [("E1", 600), ("E1", 500), ("E1", 400)]
+    taxonomy = md.split("## Failure taxonomy")[1].split("## E4")[0]
+    row = next(line for line in taxonomy.splitlines() if line.startswith("| 400 |")).split("|")
+    assert row[2].split()[0] in ev.OUTCOMES and "%" in row[2]  # E1 with TFM
+    assert row[3].strip() == "—"  # E1 without TFM: no checkpoint here
+    assert any("E2 without TFM: no checkpoint" in n for n in result["notes"])

@@ -128,3 +128,12 @@ def test_plan_picture_reaches_tensorboard(tmp_path):
     (img,) = acc.Images("plan/deterministic")
     assert img.step == 7 and img.width > 300 and img.height > 300
     assert acc.Scalars("plan/steps")[0].value == info["steps"] <= 5
+
+
+def test_every_start_can_take_a_first_step():
+    """With reach_projection, reset resamples a start where no searched move gives every swing leg a pile (on
+    E2 at 400 piles 4.5 % of the starts the stance check alone accepts, bench.reach)."""
+    mdp = PileMDP(EnvConfig(kind="E2", n_piles=400))
+    for seed in range(15):
+        s = mdp.reset(seed)
+        assert mdp.reach.repair(s.episode.terrain, s, np.zeros(5)) is not None
