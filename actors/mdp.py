@@ -28,9 +28,9 @@ REASON_CODES: tuple[str, ...] = ("ok", BOUNDARY) + tuple(r.value for r in Reason
 SELECTOR_MAPPINGS = ("reachable", "all")
 MAX_RESETS = 1000
 STANCE_BISECTIONS = 7
+"""Resolution of the stance projection: 1/128 of the move (0.3 mm of a 40 mm step)."""
 SLIDE_FACE = 0.05
 """A stance box face counts as met by the shortened move when the foot is within this (box units) of it."""
-"""Resolution of the stance projection: 1/128 of the move (0.3 mm of a 40 mm step)."""
 CANDIDATE_POOL = 32
 """Box-metric candidates are ranked among this many horizontally nearest piles (a box half-length, 91 mm, holds
 ~10 piles of a 600-pile field in each direction along it; 32 reach ~150 mm)."""
@@ -80,6 +80,7 @@ class Proposal:
     com: np.ndarray
     euler: np.ndarray
     swing_piles: np.ndarray  # (3,) pile indices chosen for the swing legs (-1 when request is None)
+    repaired: bool = False  # the reach projection replaced the body move (EnvConfig.reach_projection)
 
 
 @dataclass(frozen=True)
@@ -193,6 +194,7 @@ class PileMDP:
         if not terrain.contains(com):
             return Proposal(None, com, euler, np.full(3, -1))
         cands, inside = self._candidates_inside(terrain, swing, com, euler)
+        repaired = None
         if self.cfg.reach_projection and not inside.any(axis=1).all():
             repaired = self.reach.repair(terrain, state, d)
             if repaired is not None:
@@ -210,7 +212,7 @@ class PileMDP:
             stance_feet=state.feet[state.stance_legs], swing_feet=terrain.piles[picks],
             stance_tripod=state.tripod, duration=self.cfg.robot.step_duration,
         )  # fmt: skip
-        return Proposal(request, com, euler, picks)
+        return Proposal(request, com, euler, picks, repaired is not None)
 
     def _candidates_inside(self, terrain: Terrain, legs, com, euler) -> tuple[np.ndarray, np.ndarray]:
         """The n_p candidates of each swing leg at a pose and whether each lies inside the leg's box there."""

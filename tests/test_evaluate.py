@@ -87,6 +87,7 @@ def test_straight_walk_by_hand(walk):
     assert row["final_dist_mm"] == pytest.approx((d - n * step) * 1e3, abs=1e-3)
     assert row["reasons"] == {"ok": n}
     assert (row["outcome"], row["stuck_reason"]) == ("success", None)
+    assert row["repaired"] == 0  # reach projection off
     # the alternating full check passes the 1st, 3rd, ... accepted transition
     assert (row["tfm_checked"], row["tfm_feasible"]) == (n, math.ceil(n / 2))
     assert row["tfm_reasons"] == ({"dynamics": n // 2} if n > 1 else {})

@@ -30,6 +30,7 @@ def test_a_policy_repeating_an_unreachable_foothold_no_longer_stalls(literal):
             for i in range(4)]
     if literal:
         assert [r["outcome"] for r in rows] == ["stuck"] * 4
+        assert sum(r["repaired"] for r in rows) == 0
         assert {r["stuck_reason"] for r in rows} == {"swing_unreachable"}
     else:
         assert all(r["outcome"] in ("success", "wandering") for r in rows), rows

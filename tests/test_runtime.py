@@ -271,7 +271,9 @@ def _pool_actor_frames(zenoh_hub, run_name, tfm, certify: bool):
                 assert d.wait_for_workers(1, timeout=10)
                 feas = PoolFeasibility(d, functools.partial(tfm.pre_decide, certify=certify))
                 policy = make_actor(POLICY)
-                actor = Actor(EnvConfig(max_steps=12), "a0", policy, feas, sent.append, n_envs=4, segment=8)
+                # the literal selector and no reach repair: an untrained policy proposes unreachable footholds
+                env = EnvConfig(max_steps=12, reach_projection=False, selector_mapping="all")
+                actor = Actor(env, "a0", policy, feas, sent.append, n_envs=4, segment=8)
                 actor.set_weights(export_actor_weights(policy, 0))
                 run_until(actor, 6, timeout=120)
                 while feas.pending:  # commit the verdicts still out, acting no more
