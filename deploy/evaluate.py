@@ -21,6 +21,8 @@ Metrics (per episode, then over episodes; `episode_metrics` and `aggregate`):
                that the full TFM (endpoint check + NLP) also accepts; null with tfm (1 by construction).
                ATR_episode: share of successful episodes all of whose accepted transitions pass the TFM.
   mean_steps, acceptance (accepted / all steps, pooled), reasons (share of all steps by outcome).
+  repaired     share of all steps whose body move the reach projection replaced (EnvConfig.reach_projection):
+               how much of the walking the MDP's repair did rather than the policy.
   outcomes     failure taxonomy, share of episodes (`outcome`): success; stuck (a run of >= STUCK_RUN consecutive
                rejections with the same reason, the deterministic policy repeating itself, or no step accepted
                at all); boundary (the same,
@@ -109,6 +111,7 @@ def episode_metrics(records: Sequence[StepRecord], full_check: Checker | None = 
         "stuck_from": stuck_from,
         "steps": steps,
         "accepted": len(accepted),
+        "repaired": sum(bool(r.proposal.repaired) for r in records),
         "success": bool(last.success),
         "reward": float(sum(r.step.reward for r in records)),
         "start_target_mm": dist_mm,
@@ -158,6 +161,7 @@ def aggregate(rows: Sequence[dict]) -> dict:
         "ATR_episode": atr_ep,
         "mean_steps": steps / len(rows),
         "acceptance": sum(r["accepted"] for r in rows) / steps,
+        "repaired": sum(r.get("repaired", 0) for r in rows) / steps,
         "reasons": {k: v / steps for k, v in sorted(reasons.items())},
         "outcomes": {k: sum(r["outcome"] == k for r in rows) / len(rows) for k in OUTCOMES},
         "stuck_reasons": dict(Counter(r["stuck_reason"] for r in rows if r["stuck_reason"])),
