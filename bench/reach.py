@@ -31,6 +31,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from actors.env import make_checker
 from actors.mdp import PileMDP
 from common.config import EnvConfig, RobotConfig
 
@@ -57,7 +58,7 @@ def pose_stats(mdp: PileMDP, seeds) -> dict:
 
 
 def walker_stats(mdp: PileMDP, seeds, max_steps: int) -> dict:
-    check = lambda req: mdp_check(mdp, req)  # noqa: E731
+    check = make_checker(replace(mdp.cfg, feasibility="kinematic"))  # the endpoint check decides
     success = trapped = 0
     steps = []
     for s in seeds:
@@ -79,14 +80,6 @@ def walker_stats(mdp: PileMDP, seeds, max_steps: int) -> dict:
     n = len(seeds)
     return {"walker_success": success / n, "walker_trapped": trapped / n,
             "walker_steps": float(np.mean(steps)) if steps else None}
-
-
-def mdp_check(mdp: PileMDP, request):
-    from feasibility_workers.tfm import endpoint_check
-    from common.transition import FeasibilityResult, Reason
-
-    reason = endpoint_check(mdp.robot, request)
-    return FeasibilityResult(reason is None, reason or Reason.OK)
 
 
 def main(argv: list[str] | None = None) -> int:
