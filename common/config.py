@@ -389,6 +389,11 @@ def piles_text(piles: tuple[int, ...]) -> str:
     return ",".join(str(p) for p in piles)
 
 
+def run_name(env: str, feasibility: str, piles: tuple[int, ...], seed: int) -> str:
+    """The default run name, <env>_<feasibility>_<piles>_s<seed> ("E2_tfm_400-500-600_s0" for a draw)."""
+    return f"{env}_{feasibility}_{'-'.join(str(p) for p in piles)}_s{seed}"
+
+
 def env_piles(piles: tuple[int, ...] | int) -> dict:
     """EnvConfig fields for one Np or a per-episode draw; max_piles grows to the largest Np (a field larger than
     the paper's 600 piles pads to its own size)."""

@@ -34,7 +34,7 @@ import time
 
 from common import protocol as P
 from common.bus import free_endpoint, router
-from common.config import BusConfig, TrainConfig, piles_arg, piles_text
+from common.config import BusConfig, TrainConfig, piles_arg, piles_text, run_name
 from deploy.progress import fmt_eta
 from deploy.procs import Child, stop_in_order
 
@@ -85,7 +85,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="PolicyConfig / PPOConfig overrides for the learner and actors, as deploy.serial's")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     a = p.parse_args(argv)
-    a.name = a.name or f"{a.env}_{a.feasibility}_{piles_text(a.piles).replace(',', '-')}_s{a.seed}"
+    a.name = a.name or run_name(a.env, a.feasibility, a.piles, a.seed)
     a.run = re.sub(r"[^A-Za-z0-9_.-]", "_", a.name)
     a.logdir = os.path.abspath(a.logdir)
     if a.actors < 1:

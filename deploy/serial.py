@@ -29,7 +29,7 @@ from dataclasses import asdict
 import torch
 
 from common.config import (PolicyConfig, PPOConfig, TFMConfig, TrainConfig, env_piles, parse_overrides, piles_arg,
-                           piles_text)
+                           run_name)
 from learner.metrics import RunningEpisodes, batch_stats, episode_records, write_scalars
 from deploy.progress import fmt_eta
 from learner.plan_view import PlanView, log_plan
@@ -85,7 +85,7 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
         checkpoint_every=a.checkpoint_every,
         plan_every=a.plan_every,
         logdir=a.logdir,
-        name=a.name or f"{a.env}_{a.feasibility}_{piles_text(a.piles).replace(',', '-')}_s{a.seed}",
+        name=a.name or run_name(a.env, a.feasibility, a.piles, a.seed),
         seed=a.seed,
         resume=a.resume,
         max_episode_steps=a.max_episode_steps,

@@ -45,7 +45,7 @@ from dataclasses import asdict
 import torch
 
 from common import protocol as P
-from common.config import BusConfig, PolicyConfig, PPOConfig, TrainConfig, env_piles, piles_arg, piles_text
+from common.config import BusConfig, PolicyConfig, PPOConfig, TrainConfig, env_piles, piles_arg, run_name
 from learner.plan_view import PlanView, log_plan
 
 LEARNER_ID = "learner"
@@ -301,7 +301,7 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     P.keys.rollouts(a.run)
     cfg = TrainConfig(env=a.env, n_piles=max(a.piles), piles_draw=env_piles(a.piles)["piles_draw"], feasibility=a.feasibility, total_steps=a.total_steps,
                       frames_per_batch=a.frames_per_batch, checkpoint_every=a.checkpoint_every, plan_every=a.plan_every, logdir=a.logdir,
-                      name=a.name or f"{a.env}_{a.feasibility}_{piles_text(a.piles).replace(',', '-')}_s{a.seed}", seed=a.seed, resume=a.resume)
+                      name=a.name or run_name(a.env, a.feasibility, a.piles, a.seed), seed=a.seed, resume=a.resume)
     return cfg, a
 
 
