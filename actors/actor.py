@@ -31,7 +31,12 @@ Rollout layout (one `RolloutBatch` per env per `--segment` consecutive frames; s
   s). The field of ("next", ...) is the
   frame's own field (a done step's next observation is the final one of its episode).
 - policy_version (T,): learner version of the weights each frame was acted with. info: "incarnation" (random per
-  actor process: the learner deduplicates by (actor, incarnation, seq)), "env", "kind", "feasibility".
+  actor process: the learner deduplicates by (actor, incarnation, seq)), "learner" (the incarnation of the
+  learner whose weights acted every frame of it: weights from a new learner discard unfinished segments),
+  "env", "kind", "feasibility". `check_segment` is what the learner checks before training on one.
+
+Before each segment put, a `Metrics` of role "ledger" (incarnation, frames shipped so far including it, env
+steps) goes out, so the frames the actors claim bound what any learner trained on, even after a kill -9.
 
 `unpack_segments` turns a list of same-length segments into the learner's [B, T] TensorDict.
 """
@@ -46,7 +51,6 @@ one_thread()  # before numpy is imported: one core per actor process
 
 import argparse  # noqa: E402
 import functools  # noqa: E402
-import math  # noqa: E402
 import signal  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
@@ -59,8 +63,10 @@ import torch  # noqa: E402
 
 from actors.mdp import REASON_CODES, PileMDP, State  # noqa: E402
 from common import protocol as P  # noqa: E402
+from common.guard import Refusals  # noqa: E402
 from common.config import BusConfig, EnvConfig, PolicyConfig, TFMConfig, env_piles, piles_arg, piles_text  # noqa: E402
-from common.transition import FeasibilityResult, stage_and_time  # noqa: E402
+from common.observation import ACTION_DIM  # noqa: E402
+from common.transition import STAGE_CODES, FeasibilityResult, stage_and_time  # noqa: E402
 
 FIELD_KEYS = ("piles", "pile_mask", "knn", "field_id")
 """Per-episode observation entries: sent once per segment and episode in `RolloutBatch.fields`."""
@@ -203,6 +209,49 @@ def unpack_segments(msgs: list[P.RolloutBatch]):
     return TensorDict({**root, "next": TensorDict(nxt, batch_size=[B, T])}, batch_size=[B, T])
 
 
+def segment_layout(env_cfg: EnvConfig) -> dict:
+    """{"frames" | "fields": {name: (shape after the leading dim, dtype)}} of this env config's segments, taken
+    from a real one-frame segment (so it can never disagree with `pack_segment`), and "max_piles"."""
+    mdp = PileMDP(env_cfg)
+    state = mdp.reset(0)
+    obs = mdp.observe(state)
+    frame = {"episode": state.episode, "obs": obs, "next": obs, "action": np.zeros(ACTION_DIM), "log_prob": 0.0,
+             "version": 0, "done": False, "terminated": False, "truncated": False, "accepted": True, "reason": 0,
+             "success": False, "start_dist": 0.0, "reward": 0.0, "episode_reward": 0.0, "step_count": 0,
+             "stage": 0, "check_s": 0.0}
+    seg = pack_segment("layout", 0, [frame], {})
+    sig = lambda d: {k: (v.shape[1:], v.dtype) for k, v in d.items()}  # noqa: E731
+    return {"frames": sig(seg.frames), "fields": sig(seg.fields), "max_piles": env_cfg.max_piles}
+
+
+_INDEX_RANGES = {"local_idx": "piles", "next.local_idx": "piles", "knn": "piles",
+                 "next.reason": len(REASON_CODES), "next.stage": len(STAGE_CODES)}
+
+
+def check_segment(msg: P.RolloutBatch, layout: dict) -> None:
+    """Raise ProtocolError unless a decoded `RolloutBatch` can be trained on: exactly the layout's entries with
+    its shapes and dtypes, finite floats, actions inside [-1, 1] (the tanh's image), indices in range. The schema
+    check of `common.protocol` knows only the message's outer shape; this is what keeps a hostile or corrupted
+    segment out of a PPO update."""
+    for part in ("frames", "fields"):
+        got, want = getattr(msg, part), layout[part]
+        if set(got) != set(want):
+            raise P.ProtocolError(f"{part}: entries {sorted(got)}, expected {sorted(want)}")
+        for k, (shape, dtype) in want.items():
+            v = got[k]
+            if v.shape[1:] != shape or v.dtype != dtype:
+                raise P.ProtocolError(f"{part}.{k}: {v.dtype}{v.shape[1:]} per row, expected {dtype}{shape}")
+            if v.dtype.kind == "f" and not np.isfinite(v).all():
+                raise P.ProtocolError(f"{part}.{k}: not finite")
+            hi = _INDEX_RANGES.get(k)
+            if hi is not None:
+                hi = layout["max_piles"] if hi == "piles" else hi
+                if v.size and (v.min() < 0 or v.max() >= hi):
+                    raise P.ProtocolError(f"{part}.{k}: indices outside [0, {hi})")
+    if msg.frames["action"].size and np.abs(msg.frames["action"]).max() > 1.0:
+        raise P.ProtocolError("frames.action: outside [-1, 1]")
+
+
 # ----- the actor ----------------------------------------------------------------------------------------------------
 @dataclass
 class _Env:
@@ -211,7 +260,7 @@ class _Env:
     rng: np.random.Generator
     frames: list = field(default_factory=list)
     ep_reward: float = 0.0
-    pending: tuple | None = None  # (proposal, action, log_prob, version) waiting for its verdict
+    pending: tuple | None = None  # (proposal, action, log_prob, version, learner) waiting for its verdict
 
 
 class Actor:
@@ -234,9 +283,16 @@ class Actor:
         """Steps taken with one weights version after which the actor stops acting until newer weights are set
         (0: never stops). Frames a slower learner would drop as too old are then not collected at all."""
         self.version = -1
+        self.learner = 0
+        """Incarnation of the learner whose weights are loaded (`Weights.learner`); frames are kept only while it
+        stays the same (a restarted learner's versions start again from its checkpoint)."""
+        self.discarded = 0
+        """Frames dropped unshipped because the learner they were acted for was replaced."""
         self.steps_at_version = 0
         self.incarnation = int.from_bytes(os.urandom(6), "little")
         self.seq = 0
+        self.shipped = 0
+        """Frames handed to the bus in segments (counted by `ship`)."""
         self.steps = self.episodes = self.inferences = 0
         self.infer_time = 0.0
         ss = np.random.SeedSequence([seed, zlib.crc32(actor_id.encode())])
@@ -247,12 +303,21 @@ class Actor:
             self.envs.append(_Env(state, self.mdp.observe(state), rng))
         torch.manual_seed(int(ss.generate_state(1)[0]))
 
-    def set_weights(self, weights: dict) -> int:
-        """Load an `export_actor_weights` dict; returns and records its version."""
+    def set_weights(self, weights: dict, learner: int | None = None) -> int:
+        """Load an `export_actor_weights` dict; returns and records its version. `learner`: the incarnation of
+        the learner that sent it (`Weights.learner`); a new one discards the frames of unfinished segments and
+        of steps in flight, all acted for the learner that is gone."""
         from common.policy import load_actor_weights
 
         version = load_actor_weights(self.policy, weights)
-        if version != self.version:
+        new_learner = learner is not None and learner != self.learner
+        if new_learner:
+            if self.version >= 0:
+                self.discarded += sum(len(e.frames) for e in self.envs)
+                for e in self.envs:
+                    e.frames = []
+            self.learner = learner
+        if version != self.version or new_learner:  # a restarted learner may resume at the version we hold
             self.version, self.steps_at_version = version, self.steps
         return self.version
 
@@ -271,7 +336,7 @@ class Actor:
             for i, action, log_prob in zip(ready, *self._infer(ready)):
                 env = self.envs[i]
                 proposal = self.mdp.propose(env.state, action)
-                env.pending = (proposal, action, log_prob, self.version)
+                env.pending = (proposal, action, log_prob, self.version, self.learner)
                 if proposal.request is None:  # the CoM left the field: nothing to check
                     self._commit(i, None)
                 else:
@@ -301,20 +366,23 @@ class Actor:
 
     def _commit(self, i: int, result: FeasibilityResult | None) -> None:
         env = self.envs[i]
-        proposal, action, log_prob, version = env.pending
+        proposal, action, log_prob, version, learner = env.pending
         env.pending = None
         step = self.mdp.commit(env.state, proposal, result)
         nobs = self.mdp.observe(step.state)
         env.ep_reward += step.reward
         done = step.terminated or step.truncated
         stage, check_s = stage_and_time(result)
-        env.frames.append({
-            "episode": env.state.episode, "obs": env.obs, "next": nobs, "action": action, "log_prob": log_prob,
-            "version": version, "reward": step.reward, "done": done, "terminated": step.terminated,
-            "truncated": step.truncated, "accepted": step.accepted, "reason": REASON_CODES.index(step.reason),
-            "success": step.success, "start_dist": env.state.episode.start_target_dist,
-            "episode_reward": env.ep_reward, "step_count": step.state.step, "stage": stage, "check_s": check_s,
-        })  # fmt: skip
+        if learner != self.learner:  # acted for a learner that has been replaced since
+            self.discarded += 1
+        else:
+            env.frames.append({
+                "episode": env.state.episode, "obs": env.obs, "next": nobs, "action": action, "log_prob": log_prob,
+                "version": version, "reward": step.reward, "done": done, "terminated": step.terminated,
+                "truncated": step.truncated, "accepted": step.accepted, "reason": REASON_CODES.index(step.reason),
+                "success": step.success, "start_dist": env.state.episode.start_target_dist,
+                "episode_reward": env.ep_reward, "step_count": step.state.step, "stage": stage, "check_s": check_s,
+            })  # fmt: skip
         self.steps += 1
         if done:
             self.episodes += 1
@@ -323,7 +391,7 @@ class Actor:
         else:
             env.state, env.obs = step.state, nobs
         if len(env.frames) >= self.segment:
-            info = {"incarnation": self.incarnation, "env": i, "kind": self.mdp.cfg.kind,
+            info = {"incarnation": self.incarnation, "learner": self.learner, "env": i, "kind": self.mdp.cfg.kind,
                     "feasibility": self.mdp.cfg.feasibility}
             self.sink(pack_segment(self.id, self.seq, env.frames, info))
             self.seq += 1
@@ -338,44 +406,53 @@ class Actor:
 class WeightsFollower:
     """The learner's weights as an actor sees them: `first` asks the learner's queryable (retried until it
     answers: late joiners get the current version), `newest` returns the newest put since the last call (the
-    subscription keeps only one: RingChannel(1)), or None."""
+    subscription keeps only one: RingChannel(1)), or None. Every payload is untrusted: one that is not a valid
+    `Weights`, or whose version goes back while the learner incarnation stays the same, is counted in
+    `refused` (per key family, a log line at most every 10 s) and dropped; nothing raises out of the loop."""
 
-    def __init__(self, bus, run: str):
+    def __init__(self, bus, run: str, who: str = "actor"):
         self.bus, self.key_latest = bus, P.keys.latest_weights(run)
         self.sub = bus.subscribe_latest(P.keys.weights(run))
-        self.refused, self._last_log = 0, -math.inf
+        self.refused = Refusals(who)
+        self.seen: tuple[int, int] | None = None  # (learner, version) of the last weights accepted
 
     def first(self, stop: threading.Event, timeout: float = 2.0, period: float = 0.5) -> P.Weights | None:
         while not stop.is_set():
-            for reply in self.bus.get(self.key_latest, timeout=timeout):
-                if reply.ok is not None:
-                    try:
-                        return P.decode(reply.ok.payload.to_bytes(), expect=P.Weights)
-                    except P.ProtocolError as e:
-                        print(f"[actor] bad weights reply: {e}", file=sys.stderr, flush=True)
+            w = self.latest(timeout)
+            if w is not None:
+                return w
             stop.wait(period)
         return None
 
+    def latest(self, timeout: float = 1.0) -> P.Weights | None:
+        """One ask of the learner's queryable: its current weights, or None. A throttled actor asks now and then,
+        because the put of a new version can be lost to it (the subscription keeps one sample, and a put by any
+        other peer on the key displaces it)."""
+        for reply in self.bus.get(self.key_latest, timeout=timeout):
+            w = self._read("latest_weights", reply.ok.payload.to_bytes()) if reply.ok is not None else None
+            if w is not None:
+                return w
+        return None
+
     def newest(self) -> P.Weights | None:
-        """The newest well-formed put since the last call, or None. A payload that is not a valid `Weights`
-        (any peer on the router can put on the key) is counted in `refused`, logged at most every 10 s and
-        dropped: it never raises out of the actor's loop."""
+        """The newest acceptable put since the last call, or None."""
         sample = self.sub.try_recv()
-        if sample is None:
-            return None
+        return None if sample is None else self._read("weights", sample.payload.to_bytes())
+
+    def _read(self, family: str, payload: bytes) -> P.Weights | None:
         try:
-            return P.decode(sample.payload.to_bytes(), expect=P.Weights)
+            w = P.decode(payload, expect=P.Weights)
         except P.ProtocolError as e:
-            self.refuse(f"bad weights put: {e}")
+            self.refused.add(family, e)
             return None
+        if self.seen is not None and w.learner == self.seen[0] and w.version < self.seen[1]:
+            self.refused.add(family, f"version {w.version} after {self.seen[1]} from the same learner {w.learner}")
+            return None
+        return w
 
-    def refuse(self, why: str) -> None:
-        self.refused += 1
-        now = time.monotonic()
-        if now - self._last_log >= 10.0:
-            self._last_log = now
-            print(f"[actor] refused weights ({self.refused} so far): {why[:300]}", file=sys.stderr, flush=True)
-
+    def loaded(self, w: P.Weights) -> None:
+        """`w` was loaded: later versions are compared with it."""
+        self.seen = (w.learner, w.version)
 
 class _Rates:
     """Per-period differences of counters, for metrics."""
@@ -423,6 +500,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     return a
 
 
+LATEST_PERIOD = 2.0
+"""Seconds an actor stays throttled before it asks the learner's latest weights, and between two asks
+(`WeightsFollower.latest`)."""
+
+
 def _stop_event() -> threading.Event:
     """Set by SIGTERM / SIGINT, or when the launcher named in HEXAPOD_PARENT_PID is gone (checked by callers)."""
     stop = threading.Event()
@@ -465,40 +547,57 @@ def main(argv=None) -> int:
             feas = PoolFeasibility(dispatcher, functools.partial(tfm.pre_decide, certify=a.actor_certificate))
         else:
             feas = LocalFeasibility(tfm.kinematic_check)
-        actor = Actor(env_cfg, a.id, make_actor(policy_cfg), feas, lambda m: pub.put(P.encode(m)), a.envs,
+        actor = Actor(env_cfg, a.id, make_actor(policy_cfg), feas, lambda m: ship(bus, a, actor, pub, m), a.envs,
                       a.segment, seed=a.seed * 1_000_003 + first.version,  # fresh episodes after a resume
                       frames_ahead=a.frames_ahead)
-        actor.set_weights(first.state)
+        actor.set_weights(first.state, first.learner)
+        weights.loaded(first)
         print(f"[actor {a.id}] {a.envs} envs on {a.env}/{piles_text(a.piles)}, {a.feasibility}; weights v{actor.version}",
               flush=True)
-        rates, t_metrics = _Rates(), time.monotonic()
+        rates, t_metrics, t_asked = _Rates(), time.monotonic(), time.monotonic()
         while not stop.is_set() and not parent_gone():
-            w = weights.newest()  # loaded between inference batches; a lower version: the learner restarted
-            if w is not None and w.version != actor.version:
+            w = weights.newest()  # loaded between inference batches
+            if not actor.throttled:
+                t_asked = time.monotonic()
+            elif w is None and time.monotonic() - t_asked >= LATEST_PERIOD:  # throttled that long: ask
+                t_asked, w = time.monotonic(), weights.latest()
+            if w is not None and (w.version, w.learner) != (actor.version, actor.learner):
                 try:
-                    actor.set_weights(w.state)
+                    actor.set_weights(w.state, w.learner)
+                    weights.loaded(w)
                 except ValueError as e:  # decodes, but does not fit this policy: keep acting with the old
-                    weights.refuse(str(e))
+                    weights.refused.add("weights", e)
             seq = actor.seq
             actor.step()
             # Every period, and at once with the first segment: the learner's first update then sees actor
             # metrics (env steps/s, in-flight requests) even in a run shorter than a period.
             if time.monotonic() - t_metrics >= a.metrics_period or (seq == 0 and actor.seq > 0):
                 t_metrics = time.monotonic()
-                _publish_metrics(bus, a, actor, feas, rates)
+                _publish_metrics(bus, a, actor, feas, rates, weights)
+        _publish_metrics(bus, a, actor, feas, rates, weights)  # the final totals
         if dispatcher is not None:
             dispatcher.close()
     print(f"[actor {a.id}] stopped after {actor.steps} steps, {actor.seq} segments", flush=True)
     return 0
 
 
-def _publish_metrics(bus, a, actor: Actor, feas, rates: _Rates) -> None:
+def ship(bus, a, actor: Actor, pub, msg: P.RolloutBatch) -> None:
+    """Put one segment, after a "ledger" Metrics claiming the frames shipped so far including it (so what the
+    actors claim bounds what the learner can have trained on, even for an actor killed right after a put)."""
+    actor.shipped += len(msg.policy_version)
+    ledger = {"incarnation": actor.incarnation, "frames_shipped": actor.shipped, "env_steps": actor.steps}
+    bus.put(P.keys.metrics(a.run, "ledger", a.id), P.encode(P.Metrics("ledger", a.id, time.time(), ledger)))
+    pub.put(P.encode(msg))
+
+
+def _publish_metrics(bus, a, actor: Actor, feas, rates: _Rates, weights: WeightsFollower) -> None:
     st = feas.stats()
     counters = {"env_steps": actor.steps, "episodes": actor.episodes, "segments": actor.seq,
                 "feasibility_requests": st.get("remote", st.get("submitted", 0)), "infer_time": actor.infer_time,
                 "inferences": actor.inferences}
     values = {**rates(counters), "env_steps": actor.steps, "version": actor.version, "in_flight": actor.in_flight,
-              "pool_pending": feas.pending, **{f"dispatcher_{k}": v for k, v in st.items()}}
+              "pool_pending": feas.pending, "incarnation": actor.incarnation, "discarded_frames": actor.discarded,
+              **weights.refused.metrics(), **{f"dispatcher_{k}": v for k, v in st.items()}}
     values["infer_share"] = values.pop("infer_time_s")
     try:
         bus.put(P.keys.metrics(a.run, "actor", a.id), P.encode(P.Metrics("actor", a.id, time.time(), values)),

@@ -423,7 +423,7 @@ def enable_field_cache(module: nn.Module, n_fields: int) -> None:
 
 def load_actor_weights(actor: nn.Module, weights: dict) -> int:
     """Load a dict made by `export_actor_weights` (numpy arrays or tensors) into `actor` in place (strict: every
-    name must match, shapes and floating dtypes included). Returns the version. Weights that do not fit raise
+    name must match, shapes and floating dtypes included, every float finite). Returns the version. Weights that do not fit raise
     ValueError before anything is copied, so a refused dict never leaves the actor half loaded."""
     import numpy as np
 
@@ -436,6 +436,8 @@ def load_actor_weights(actor: nn.Module, weights: dict) -> int:
         if t.shape != own[k].shape or t.is_floating_point() != own[k].is_floating_point():
             raise ValueError(f"weights do not fit the policy: {k} is {t.dtype} {tuple(t.shape)}, "
                              f"expected {own[k].dtype} {tuple(own[k].shape)}")
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"weights do not fit the policy: {k} is not finite")
     actor.load_state_dict(state, strict=True)
     for m in actor.modules():
         if isinstance(m, FieldEncoder):

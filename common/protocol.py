@@ -9,12 +9,15 @@ Keys live under a run prefix, `hexapod/<run>/...`, so two runs sharing one route
     hexapod/<run>/weights                 learner → actors, put of `Weights`
     hexapod/<run>/weights/latest          learner's queryable answering the newest `Weights` (late joiners)
     hexapod/<run>/rollouts/<actor>        actor → learner, put of `RolloutBatch` (congestion control BLOCK)
-    hexapod/<run>/metrics/<role>/<id>     any role, put of `Metrics` about once a second
+    hexapod/<run>/metrics/<role>/<id>     any role, put of `Metrics` about once a second (role "ledger": an
+                                          actor's frames shipped, before each rollout put; role "launcher":
+                                          the launcher's restart counts)
     hexapod/<run>/status/<role>/<id>      any role, put of `Status` on state changes
 
 A message on the wire is a msgpack map `{"type": <TYPE>, "v": SCHEMA_VERSION, <fields>...}` (see
-`common.codec`). `decode` checks the type is known (and expected), the version is equal, every field is
-present, no unknown field is, and each has the right type and shape; anything else raises `ProtocolError`.
+`common.codec`). `decode` checks the size cap of the expected types (`MAX_BYTES`) before unpacking, then that
+the type is known (and expected), the version is equal, every field is present, no unknown field is, and each has
+the right type and shape; anything else raises `ProtocolError`.
 """
 
 from __future__ import annotations
@@ -33,8 +36,9 @@ __all__ = [
     "RolloutBatch", "Metrics", "Status", "encode", "decode", "MESSAGE_TYPES",
 ]
 
-SCHEMA_VERSION = 2
-"""Bumped whenever a message's fields change; peers with another version are rejected, not misread."""
+SCHEMA_VERSION = 3
+"""Bumped whenever a message's fields change; peers with another version are rejected, not misread.
+3: `Weights.learner` (the learner's incarnation)."""
 
 ROOT = "hexapod"
 
@@ -288,12 +292,15 @@ class Weights:
     """Learner → actors on `keys.weights` (and `keys.latest_weights`): a flat state dict."""
 
     TYPE = "weights"
-    SPEC = {"version": _nonneg_int, "state": _dict_of(_array(kind="biuf"), nonempty=True)}
+    SPEC = {"version": _nonneg_int, "state": _dict_of(_array(kind="biuf"), nonempty=True), "learner": _nonneg_int}
 
     version: int
     """Learner's policy version (number of optimiser phases); stamped on every frame acted with it."""
     state: dict
     """name → array (numpy on encode or decode, torch when decoded with tensors="torch")."""
+    learner: int = 0
+    """Incarnation of the learner process (random per process). Another value means the learner restarted: its
+    versions start again from its checkpoint, and frames acted with the old learner's weights are stale."""
 
 
 def _check_rollout(m: "RolloutBatch"):
@@ -372,6 +379,13 @@ MESSAGE_TYPES = {
 }
 """Wire type name → message class."""
 
+_KiB, _MiB = 1 << 10, 1 << 20
+MAX_BYTES = {"feas_req": 16 * _KiB, "feas_rep": 16 * _KiB, "error": 16 * _KiB, "weights": 64 * _MiB,
+             "rollout": 32 * _MiB, "metrics": 64 * _KiB, "status": 64 * _KiB}
+"""Largest encoded size of each message type, checked before a payload is unpacked. Measured: a request or
+reply ~0.6 kB, the default policy's weights 0.77 MB, a 64-frame rollout segment of a 1200-pile field well under
+1 MB, metrics ~1 kB; the caps leave room for larger policies and segments."""
+
 
 def _validate(cls, d: dict):
     _record(cls.SPEC)(d)
@@ -392,14 +406,23 @@ def encode(msg) -> bytes:
         _validate(cls, d)
     except ProtocolError as e:
         raise ProtocolError(f"cannot encode {cls.TYPE}: {e}") from None
-    return packb({"type": cls.TYPE, "v": SCHEMA_VERSION, **d})
+    out = packb({"type": cls.TYPE, "v": SCHEMA_VERSION, **d})
+    if len(out) > MAX_BYTES[cls.TYPE]:  # the receiver would refuse it: say so here
+        raise ProtocolError(f"cannot encode {cls.TYPE}: {len(out)} bytes, over its {MAX_BYTES[cls.TYPE]}-byte cap")
+    return out
 
 
 def decode(buf, expect=None, tensors: str = "numpy"):
     """Decode and validate one message.
 
     expect: a message class or tuple of them; another type raises ProtocolError. tensors: "numpy" or "torch".
+    A payload larger than MAX_BYTES of every type it may be raises ProtocolError before it is unpacked.
     """
+    allowed = None if expect is None else (expect if isinstance(expect, tuple) else (expect,))
+    cap = max(MAX_BYTES[c.TYPE] for c in (allowed or MESSAGE_TYPES.values()))
+    if len(buf) > cap:
+        raise ProtocolError(f"payload of {len(buf)} bytes is over the {cap}-byte cap of "
+                            f"{'/'.join(c.TYPE for c in allowed) if allowed else 'any message'}")
     d = unpackb(buf)
     if not isinstance(d, dict):
         raise ProtocolError(f"message must be a map, got {type(d).__name__}")
@@ -409,10 +432,11 @@ def decode(buf, expect=None, tensors: str = "numpy"):
         raise ProtocolError(f"unknown message type {t!r}")
     if v != SCHEMA_VERSION:
         raise ProtocolError(f"{t}: schema version {v!r}, this process speaks {SCHEMA_VERSION}")
-    if expect is not None:
-        allowed = expect if isinstance(expect, tuple) else (expect,)
+    if allowed is not None:
         if cls not in allowed:
             raise ProtocolError(f"expected {'/'.join(c.TYPE for c in allowed)}, got {t}")
+    if len(buf) > MAX_BYTES[t]:
+        raise ProtocolError(f"{t}: {len(buf)} bytes, over its {MAX_BYTES[t]}-byte cap")
     try:
         msg = _validate(cls, d)
     except ProtocolError as e:

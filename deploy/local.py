@@ -16,9 +16,15 @@ role, the steady-state window between the learner's first and last update: train
 fraction, CPU per role).
 
 Ctrl-C or SIGTERM: actors, then the learner (it finishes its update and writes a final checkpoint), then the
-workers are stopped; exit 0. A second Ctrl-C kills them at once. A worker or actor that dies is reported with
-the end of its log and the run goes on without it (it stops, exit 1, when no actor or, with tfm, no worker is
-left); if the learner dies the run stops with exit 1.
+workers are stopped; exit 0. A second Ctrl-C kills them at once.
+
+Supervision (`deploy.supervisor`): a worker, actor or learner that dies is reported with the end of its log and
+started again after a backoff (1 s, doubling per recent restart, at most 30 s); the learner restarts with
+--resume from its last checkpoint while actors and workers keep running and pick up its new weights. A slot
+that needs more than --restarts restarts in 10 minutes is given up and named; the run stops (exit 1) when the
+learner is given up, or when no actor or (tfm) no worker is left. Restarts are printed, counted in TensorBoard
+(supervision/restarts/<role>, via the launcher's Metrics on the bus) and in local_summary.json, which also holds
+the frames the actors shipped (their "ledger" Metrics) against the env steps trained.
 """
 
 from __future__ import annotations
@@ -35,8 +41,10 @@ import time
 from common import protocol as P
 from common.bus import free_endpoint, router
 from common.config import BusConfig, TrainConfig, piles_arg, piles_text, run_name
+from common.guard import Refusals, number
 from deploy.progress import fmt_eta
 from deploy.procs import Child, stop_in_order
+from deploy.supervisor import RestartPolicy, Supervisor
 
 STOP_TIMEOUT = {"actor": 20.0, "learner": 300.0, "worker": 20.0}
 """Seconds each role gets to stop after SIGTERM (the learner may be inside an update) before SIGKILL."""
@@ -83,6 +91,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "busy on the other cores, 2 OpenMP threads made an update 30x slower on 2 cores")
     p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
                    help="PolicyConfig / PPOConfig overrides for the learner and actors, as deploy.serial's")
+    p.add_argument("--restarts", type=int, default=RestartPolicy().budget,
+                   help="restarts allowed per process within 10 minutes before it is given up (0: none; "
+                        "default %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     a = p.parse_args(argv)
     a.name = a.name or run_name(a.env, a.feasibility, a.piles, a.seed)
@@ -129,7 +140,8 @@ def make_children(a: argparse.Namespace, endpoint: str) -> list[Child]:
 
 
 class Monitor:
-    """Learner metrics/status and worker metrics from the bus (callbacks enqueue; `drain` on the main thread)."""
+    """Learner metrics/status, worker metrics and the actors' ledgers from the bus (callbacks enqueue; `drain`
+    on the main thread). Every payload is untrusted: what does not decode or fit is counted and dropped."""
 
     def __init__(self, bus, run: str):
         from zenoh.handlers import Callback
@@ -139,6 +151,10 @@ class Monitor:
         self.learner_state = ""
         self.workers: dict[str, dict] = {}
         self.busy = {"busy_s": 0.0, "window_s": 0.0, "counting": False}
+        self.shipped: dict[tuple, float] = {}  # (actor id, incarnation) → frames shipped (its ledger)
+        self.learners: dict[float, dict] = {}  # learner incarnation → its latest metrics
+        self.steps_at_start: float | None = None
+        self.refused = Refusals("local")
         put = lambda s: self.events.put(s.payload.to_bytes())  # noqa: E731
         bus.subscriber(P.keys.metrics(run), Callback(put))
         bus.subscriber(P.keys.status(run), Callback(put))
@@ -146,41 +162,59 @@ class Monitor:
     def drain(self) -> None:
         while True:
             try:
-                m = P.decode(self.events.get_nowait(), expect=(P.Metrics, P.Status))
+                raw = self.events.get_nowait()
             except queue.Empty:
                 return
-            except P.ProtocolError:
-                continue
-            if isinstance(m, P.Status):
-                if m.role == "learner":
-                    self.learner_state = m.state
-                    self.learner.update(m.detail)
-            elif m.role == "learner":
-                self.learner = m.values
-            elif m.role == "worker":
-                self.workers[m.id] = {**m.values, "_t": time.monotonic()}
-                if self.busy["counting"]:
-                    w = float(m.values.get("window", 0.0))
-                    self.busy["busy_s"] += float(m.values.get("busy_fraction", 0.0)) * w
-                    self.busy["window_s"] += w
+            try:
+                self._handle(P.decode(raw, expect=(P.Metrics, P.Status)))
+            except Exception as e:  # ProtocolError, or values of the wrong kind
+                self.refused.add("metrics", e)
+
+    def _handle(self, m) -> None:
+        if isinstance(m, P.Status):
+            if m.role == "learner":
+                self.learner_state = m.state
+                self.learner.update(m.detail)
+                if m.state == "ready" and self.steps_at_start is None:
+                    self.steps_at_start = number(m.detail, "env_steps")
+        elif m.role == "learner":
+            self.learner = m.values
+            self.learners[number(m.values, "learner")] = m.values
+        elif m.role == "ledger":
+            key = (m.id, number(m.values, "incarnation"))
+            self.shipped[key] = max(self.shipped.get(key, 0.0), number(m.values, "frames_shipped"))
+        elif m.role == "worker":
+            self.workers[m.id] = {**m.values, "_t": time.monotonic()}
+            if self.busy["counting"]:
+                w = number(m.values, "window")
+                self.busy["busy_s"] += number(m.values, "busy_fraction") * w
+                self.busy["window_s"] += w
 
     def worker_busy(self) -> float:
         fresh = [w for w in self.workers.values() if time.monotonic() - w["_t"] < 3.0]
-        return sum(w.get("busy_fraction", 0.0) for w in fresh) / len(fresh) if fresh else float("nan")
+        return sum(number(w, "busy_fraction") for w in fresh) / len(fresh) if fresh else float("nan")
+
+    def ledger(self) -> dict:
+        """Frames the actors shipped against env steps trained in this launch, duplicates over all learners."""
+        final = number(self.learner, "env_steps")
+        return {"frames_shipped": sum(self.shipped.values()), "actor_incarnations": len(self.shipped),
+                "env_steps_trained": final - (self.steps_at_start or 0.0),
+                "duplicates": sum(number(v, "duplicates") for v in self.learners.values()),
+                "learner_incarnations": len(self.learners)}
 
 
 def progress_line(a, mon: Monitor, children: list[Child]) -> str:
-    m = mon.learner
-    steps, rate = int(m.get("env_steps", 0)), m.get("train_steps_s") or m.get("env_steps_s") or 0.0
+    m, nan = mon.learner, float("nan")
+    steps = int(number(m, "env_steps"))
+    rate = number(m, "train_steps_s") or number(m, "env_steps_s")
     eta = (a.total_steps - steps) / rate if rate else float("inf")
     workers = [c for c in children if c.role == "worker"]
     pool = (f"workers {sum(c.alive for c in workers)}/{len(workers)} busy {mon.worker_busy():.2f}" if workers
             else "kinematic (no workers)")
-    succ, rew = m.get("success_rate"), m.get("episode_reward")
-    return (f"[local] upd {int(m.get('updates', 0)):4d} | steps {steps}/{a.total_steps} | "
-            f"env {m.get('env_steps_s', 0.0):.0f}/s train {m.get('train_steps_s') or 0.0:.0f}/s | "
-            f"succ {succ if succ is not None else float('nan'):.2f} rew {rew if rew is not None else float('nan'):.1f} "
-            f"({int(m.get('episodes', 0))} ep) | {pool} | lag {m.get('policy_lag_mean') or float('nan'):.2f} | "
+    return (f"[local] upd {int(number(m, 'updates')):4d} | steps {steps}/{a.total_steps} | "
+            f"env {number(m, 'env_steps_s'):.0f}/s train {number(m, 'train_steps_s'):.0f}/s | "
+            f"succ {number(m, 'success_rate', nan):.2f} rew {number(m, 'episode_reward', nan):.1f} "
+            f"({int(number(m, 'episodes'))} ep) | {pool} | lag {number(m, 'policy_lag_mean', nan):.2f} | "
             f"ETA {fmt_eta(eta)}")
 
 
@@ -196,34 +230,54 @@ class _Signals:
             print(f"\n[local] {signal.Signals(signum).name}: stopping (again to kill)", flush=True)
 
 
-def supervise(a, children: list[Child], mon: Monitor, sig: _Signals, window: dict) -> tuple[int, str]:
-    """Until the learner ends, a signal, or no actor/worker is left: (exit code, reason)."""
+def supervise(a, children: list[Child], mon: Monitor, sig: _Signals, window: dict, hub) -> tuple[int, str, Supervisor]:
+    """Until the learner finishes, a signal, or the run cannot go on: (exit code, reason, supervisor)."""
+    learner = next(c for c in children if c.role == "learner")
+    sup = Supervisor(children, RestartPolicy(budget=a.restarts), restart_args={"learner": ["--resume"]},
+                     expected_exit=lambda c: c.role == "learner" and c.returncode == 0)
     shown = {"upd": -1, "t": time.monotonic()}
     while not sig.count:
         time.sleep(0.5)
         if sig.count:  # a signal during the sleep: what exits from here on is the shutdown, not a death
             break
-        exited = [c for c in children if c.returncode is not None and not c.reported]
+        finished = learner.returncode == 0
         mon.drain()  # after the exit check: a learner's last metrics arrive before its exit is seen
         for c in children:
             c.sample_cpu()
-        if int(mon.learner.get("updates", 0) or 0) >= 1 and "t0" not in window:  # steady window: first update on
+        if int(number(mon.learner, "updates")) >= 1 and "t0" not in window:  # steady window: first update on
             window.update(t0=time.monotonic(), cpu0=_cpu(children))
             mon.busy["counting"] = True
         _progress(a, mon, children, shown)
-        for c in exited:
-            c.reported = True
-            if c.role == "learner":
-                ok = c.returncode == 0
-                print(f"[local] learner {'finished' if ok else f'died (exit {c.returncode})'}"
-                      f"{'' if ok else chr(10) + c.tail()}", flush=True)
-                return (0, f"learner {mon.learner_state or 'exited'}") if ok else (1, "learner died")
-            print(f"[local] {c.name} died (exit {c.returncode}); the run goes on without it\n{c.tail()}", flush=True)
+        if finished:
+            print("[local] learner finished", flush=True)
+            return 0, f"learner {mon.learner_state or 'exited'}", sup
+        for c, event in sup.poll():
+            if event == "died":
+                print(f"[local] {c.name} died (exit {c.returncode})\n{c.tail()}", flush=True)
+            elif event == "restarted":
+                print(f"[local] restarted {c.name} (pid {c.pid}; {sup.restarts()[c.name]} restarts)", flush=True)
+            else:
+                print(f"[local] {c.name}: {event}", flush=True)
+            _put_restarts(hub, a.run, sup)
+        if time.monotonic() - shown.get("restarts_put", 0.0) > 3.0 and any(sup.restarts_by_role().values()):
+            shown["restarts_put"] = time.monotonic()  # again now and then: a restarted learner missed them
+            _put_restarts(hub, a.run, sup)
+        if not sup.pending("learner"):
+            return 1, f"learner given up after {sup.restarts()[learner.name]} restarts", sup
         for role in ("actor", "worker"):
-            group = [c for c in children if c.role == role]
-            if group and not any(c.alive for c in group):
-                return 1, f"no {role} left"
-    return 0, "interrupted"
+            if any(c.role == role for c in children) and not sup.pending(role):
+                return 1, f"no {role} left", sup
+    return 0, "interrupted", sup
+
+
+def _put_restarts(hub, run: str, sup: Supervisor) -> None:
+    """The launcher's Metrics: restarts per role (the learner logs them to TensorBoard) and slots given up."""
+    values = {f"restarts_{r}": n for r, n in sup.restarts_by_role().items()}
+    values["given_up"] = len(sup.given_up())
+    try:
+        hub.put(P.keys.metrics(run, "launcher", "local"), P.encode(P.Metrics("launcher", "local", time.time(), values)))
+    except Exception as e:  # best effort
+        print(f"[local] launcher metrics put failed: {e}", flush=True)
 
 
 def _progress(a, mon: Monitor, children: list[Child], shown: dict) -> None:
@@ -267,7 +321,7 @@ def main(argv=None) -> int:
                     if c.role == "learner":
                         raise
             children = [c for c in children if c.popen is not None]
-            code, reason = supervise(a, children, mon, sig, window)
+            code, reason, sup = supervise(a, children, mon, sig, window, hub)
         finally:
             mon.drain()
             mon.busy["counting"] = False
@@ -276,7 +330,7 @@ def main(argv=None) -> int:
             stop_in_order([(by_role(r), STOP_TIMEOUT[r]) for r in ("actor", "learner", "worker")],
                           force=lambda: sig.count > 1)
             mon.drain()
-    summary = _summary(a, endpoint, children, mon, window, end, code, reason, time.monotonic() - t_start)
+    summary = _summary(a, endpoint, children, mon, window, end, code, reason, time.monotonic() - t_start, sup)
     with open(os.path.join(run_dir, "local_summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     learner = next(c for c in children if c.role == "learner")
@@ -285,12 +339,15 @@ def main(argv=None) -> int:
     return code
 
 
-def _summary(a, endpoint, children, mon: Monitor, window, end, code, reason, wall) -> dict:
+def _summary(a, endpoint, children, mon: Monitor, window, end, code, reason, wall, sup: Supervisor) -> dict:
     cpu_total = _cpu(children)
+    restarts = sup.restarts()
     out = {"name": a.name, "run": a.run, "endpoint": endpoint, "exit_code": code, "reason": reason, "wall_s": wall,
            "feasibility": a.feasibility, "actors": a.actors, "workers": sum(c.role == "worker" for c in children),
-           "children": {c.name: {"role": c.role, "pid": c.pid, "exit_code": c.returncode, "cpu_s": c.cpu_s}
-                        for c in children},
+           "children": {c.name: {"role": c.role, "pid": c.pid, "pids": c.pids, "exit_code": c.returncode,
+                                 "cpu_s": c.cpu_s, "restarts": restarts[c.name]} for c in children},
+           "restarts": sup.restarts_by_role(), "given_up": sup.given_up(), "ledger": mon.ledger(),
+           "refused_by_launcher": mon.refused.counts,
            "cpu_s": cpu_total, "learner": mon.learner, "learner_state": mon.learner_state}
     if "t0" in window:
         dt = max(end["t1"] - window["t0"], 1e-9)

@@ -1,8 +1,8 @@
 """Child processes of a launcher: start (`sys.executable -m ...`, a fresh interpreter: never a fork of a process
 holding a Zenoh session), log to a file, sample CPU time, stop in order.
 
-Children stay in the launcher's process group, so a terminal's Ctrl-C or hang-up reaches them too (each stops
-cleanly on SIGINT/SIGTERM). Each child runs through this module's bootstrap,
+Each child runs in its own session (a terminal's Ctrl-C reaches only the launcher, which stops the children in
+order). Each child runs through this module's bootstrap,
 
     python -m deploy.procs MODULE [ARGS...]
 
@@ -45,12 +45,15 @@ class Child:
     cmd: list[str]
     log_path: str
     popen: subprocess.Popen | None = None
-    cpu_s: float = 0.0
-    """Latest CPU-time sample (it stays at the last value seen alive)."""
+    cpu_now: float = 0.0
+    """Latest CPU-time sample of the current process (it stays at the last value seen alive)."""
+    cpu_before: float = 0.0
+    """CPU seconds of the earlier processes of this slot (before restarts)."""
     started: float = 0.0
     reported: bool = False
-    """Its exit has been reported by the supervisor."""
-    marks: dict = field(default_factory=dict)
+    """Its exit has been reported by the launcher."""
+    pids: list = field(default_factory=list)
+    """Every pid this slot has had (restarts append)."""
 
     def start(self) -> "Child":
         env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
@@ -63,7 +66,21 @@ class Child:
                                           stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
                                           start_new_session=True)
         self.started = time.monotonic()
+        self.pids.append(self.popen.pid)
         return self
+
+    def restart(self) -> "Child":
+        """Start the command again (the previous process has exited); CPU time accumulates."""
+        if self.popen is not None:
+            self.popen.wait()
+        self.cpu_before += self.cpu_now
+        self.cpu_now, self.reported = 0.0, False
+        return self.start()
+
+    @property
+    def cpu_s(self) -> float:
+        """CPU seconds of this slot's processes so far."""
+        return self.cpu_before + self.cpu_now
 
     @property
     def pid(self) -> int:
@@ -81,7 +98,7 @@ class Child:
         if self.popen is not None:
             v = cpu_seconds(self.pid)
             if v is not None:
-                self.cpu_s = v
+                self.cpu_now = v
         return self.cpu_s
 
     def signal(self, sig: int) -> None:

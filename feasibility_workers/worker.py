@@ -5,9 +5,10 @@
 The worker declares a queryable on `keys.worker(run, id)` and a liveliness token on
 `keys.worker_liveliness(run, id)`, then serves queries one by one on its main thread (the NLP is CPU-bound; a
 second query waits in the worker's queue). Every query gets exactly one reply: a `FeasibilityReply`, or a
-`query.reply_err` with an `ErrorReply` ("malformed" for a payload that is not a valid `FeasibilityRequest`,
-"busy" when the queue is full or the worker is stopping, "internal" if the TFM raised). A bad request never kills
-the worker. About once a second it puts `Metrics` (requests served, busy fraction, solve-time p50/p95, errors)
+`query.reply_err` with an `ErrorReply` ("malformed" for a payload that is not a valid `FeasibilityRequest` or is
+over its size cap, "busy" when the queue is full or the worker is stopping, "internal" if the TFM raised).
+"malformed" and "busy" are answered on Zenoh's thread at once (size cap, then decode: microseconds), never behind
+a solve. A bad request never kills the worker. About once a second it puts `Metrics` (requests served, busy fraction, solve-time p50/p95, errors)
 on `keys.metrics(run, "worker", id)`. SIGTERM/SIGINT: finish the current solve, answer the queued queries
 "busy", close every entity, exit 0.
 
@@ -36,6 +37,7 @@ from common import protocol as P  # noqa: E402
 from common.bus import Bus, open_session  # noqa: E402
 from common.codec import unpackb  # noqa: E402
 from common.config import BusConfig, TFMConfig  # noqa: E402
+from common.guard import Refusals  # noqa: E402
 
 
 def limit_threads() -> None:
@@ -85,16 +87,24 @@ class Worker:
         self.served = 0
         self.errors = 0
         self.rejected_busy = 0
+        self.malformed = 0
+        """Queries answered "malformed" at once on the Zenoh thread (not in `served`: they never queue)."""
+        self.refused = Refusals(f"worker {self.wid}")
         self._win = _Window()
         self._last_metrics = time.monotonic()
 
     # ----- pure request handling (no bus) ------------------------------------------------------------------------
-    def handle(self, payload: bytes) -> tuple[bool, bytes]:
-        """(True, FeasibilityReply bytes) or (False, ErrorReply bytes) for one request payload."""
+    def read(self, payload: bytes) -> tuple[P.FeasibilityRequest | None, bytes]:
+        """(request, b"") for a valid `FeasibilityRequest` payload, else (None, ErrorReply bytes "malformed").
+        Cheap (size cap, then decode): the Zenoh thread runs it, so a bad query is answered at once."""
         try:
-            msg = P.decode(payload, expect=P.FeasibilityRequest)
+            return P.decode(payload, expect=P.FeasibilityRequest), b""
         except P.ProtocolError as e:
-            return False, self._error(_peek_request_id(payload), "malformed", str(e))
+            self.refused.add("worker", e)
+            return None, self._error(_peek_request_id(payload), "malformed", str(e))
+
+    def solve(self, msg: P.FeasibilityRequest) -> tuple[bool, bytes]:
+        """(True, FeasibilityReply bytes), or (False, ErrorReply bytes "internal") if the TFM raised."""
         try:
             result = self.tfm.check(msg.transition_request())
             return True, P.encode(P.FeasibilityReply.of(msg.request_id, result, self.wid))
@@ -102,19 +112,32 @@ class Worker:
             traceback.print_exc(file=sys.stderr)
             return False, self._error(msg.request_id, "internal", f"{type(e).__name__}: {e}")
 
+    def handle(self, payload: bytes) -> tuple[bool, bytes]:
+        """(True, FeasibilityReply bytes) or (False, ErrorReply bytes) for one request payload."""
+        msg, err = self.read(payload)
+        return (False, err) if msg is None else self.solve(msg)
+
     def _error(self, rid, code: str, message: str) -> bytes:
         return P.encode(P.ErrorReply(rid, code, message[:2000], self.wid))
 
     # ----- bus side -----------------------------------------------------------------------------------------------
     def _on_query(self, query: zenoh.Query) -> None:
-        """Zenoh thread: enqueue, or answer "busy" right away."""
+        """Zenoh thread: answer a malformed query "malformed" and a full queue "busy" at once; else enqueue."""
+        try:
+            msg, err = self.read(query.payload.to_bytes() if query.payload is not None else b"")
+        except Exception as e:  # nothing a peer sends may escape into Zenoh's thread
+            msg, err = None, self._error(None, "malformed", f"{type(e).__name__}: {e}")
+        if msg is None:
+            self.malformed += 1
+            self._reply(query, False, err)
+            return
         with self._gate:  # no query may slip into the queue after _shutdown drained it
             accept = self._accepting and self._queue.qsize() + self._solving < self.queue_size
             if accept:
-                self._queue.put(query)
+                self._queue.put((query, msg))
         if not accept:
             self.rejected_busy += 1
-            self._reply(query, False, self._error(None, "busy", f"worker {self.wid} is full or stopping"))
+            self._reply(query, False, self._error(msg.request_id, "busy", f"worker {self.wid} is full or stopping"))
 
     def _reply(self, query: zenoh.Query, ok: bool, body: bytes) -> None:
         try:
@@ -138,20 +161,17 @@ class Worker:
         """Main loop until `stop()`: one query at a time, metrics every period."""
         while not self._stop.is_set():
             try:
-                query = self._queue.get(timeout=0.05)
+                self._serve_one(*self._queue.get(timeout=0.05))
             except queue.Empty:
-                query = None
-            if query is not None:
-                self._serve_one(query)
+                pass
             if time.monotonic() - self._last_metrics >= self.metrics_period:
                 self.publish_metrics()
         self._shutdown()
 
-    def _serve_one(self, query: zenoh.Query) -> None:
+    def _serve_one(self, query: zenoh.Query, msg: P.FeasibilityRequest) -> None:
         t0 = time.perf_counter()
         self._solving = 1
-        payload = query.payload.to_bytes() if query.payload is not None else b""
-        ok, body = self.handle(payload)
+        ok, body = self.solve(msg)
         self._reply(query, ok, body)
         self._solving = 0
         dt = time.perf_counter() - t0
@@ -164,13 +184,14 @@ class Worker:
             self._win.errors += 1
 
     def metrics(self) -> dict:
-        """What is put on the bus: totals (served, errors, rejected_busy) and, over the window since the last put,
+        """What is put on the bus: totals (served, errors, rejected_busy, malformed, refused_worker) and, over the window since the last put,
         window (s), window_served, window_errors, busy_fraction (share of the window spent serving),
         solve_p50 / solve_p95 (s per request: decode + TFM + reply), and the queue length now."""
         w, now = self._win, time.monotonic()
         st = np.asarray(w.solve_times) if w.solve_times else np.zeros(1)
         return {
             "served": self.served, "errors": self.errors, "rejected_busy": self.rejected_busy,
+            "malformed": self.malformed, **self.refused.metrics(),
             "window": now - w.t0, "window_served": w.served, "window_errors": w.errors,
             "busy_fraction": min(1.0, w.busy / max(now - w.t0, 1e-9)),
             "solve_p50": float(np.percentile(st, 50)), "solve_p95": float(np.percentile(st, 95)),
@@ -205,10 +226,10 @@ class Worker:
         self._entities.clear()
         while True:
             try:
-                q = self._queue.get_nowait()
+                q, msg = self._queue.get_nowait()
             except queue.Empty:
                 break
-            self._reply(q, False, self._error(None, "busy", f"worker {self.wid} is stopping"))
+            self._reply(q, False, self._error(msg.request_id, "busy", f"worker {self.wid} is stopping"))
         self._status("stopped")
 
     # ----- in-process use -------------------------------------------------------------------------------------
@@ -238,7 +259,9 @@ class Worker:
 
 
 def _peek_request_id(payload: bytes):
-    """Best effort: the request id of a payload that failed validation, for the error reply."""
+    """Best effort: the request id of a payload that failed validation, for the error reply (None if oversize)."""
+    if len(payload) > P.MAX_BYTES[P.FeasibilityRequest.TYPE]:
+        return None
     try:
         d = unpackb(payload)
         rid = d.get("request_id") if isinstance(d, dict) else None

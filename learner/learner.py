@@ -18,6 +18,14 @@
   gave_up} (the actors' dispatcher totals; a gave_up request is a time_limit step no worker answered),
   rollout/policy_lag_{min,mean,max}, rollout/{received_frames,dropped_lag,duplicates,gaps}. Checkpoints
   (atomic) every --checkpoint-every updates and at exit; --resume continues from <logdir>/<name>/checkpoint.pt.
+- Untrusted input: a rollout that does not decode or does not fit the segment layout (`check_segment`), and a
+  metrics message that does not decode or holds the wrong kinds of values, is refused and counted
+  (bus/refused/<family>, with the actors' and workers' own counts); checkpoint writes that fail are logged and
+  retried after the next update.
+- Restarts: the learner's incarnation (random per process) goes out with its weights; segments acted for
+  another one, or with a version it has not published yet, are stale and dropped (rollout/stale); a resumed
+  learner purges the TensorBoard events after its checkpoint's step. The launcher's restart counts arrive as its
+  Metrics and are logged as supervision/restarts/<role>.
 - Metrics (`keys.metrics(run, "learner", "learner")`, ~1 s) and Status ("ready", "done", "stopped") for the
   launcher. After --total-steps env steps have been trained on: final checkpoint, status "done", exit 0.
   SIGTERM/SIGINT: finish the running update, checkpoint, status "stopped", exit 0.
@@ -46,6 +54,7 @@ import torch
 
 from common import protocol as P
 from common.config import BusConfig, PolicyConfig, PPOConfig, TrainConfig, env_piles, piles_arg, run_name
+from common.guard import Refusals, number
 from learner.plan_view import PlanView, log_plan
 
 LEARNER_ID = "learner"
@@ -53,23 +62,29 @@ LEARNER_ID = "learner"
 
 # ----- rollouts in ------------------------------------------------------------------------------------------------
 class Inbox:
-    """Raw rollout payloads from a Zenoh callback into a FIFO; `drain` decodes and deduplicates them.
+    """Raw rollout payloads from a Zenoh callback into a FIFO; `drain` decodes, checks and deduplicates them.
 
     Per (actor, incarnation) it tracks the next expected seq: a higher seq records a gap (missing seqs), a lower
-    one is accepted only if it was missing (late), otherwise it is a duplicate and dropped."""
+    one is accepted only if it was missing (late), otherwise it is a duplicate and dropped. The first seq seen of
+    a source starts its count (a learner restarted mid-run meets actors at seq > 0). Every payload is untrusted:
+    one that does not decode, or (with `layout`) cannot be trained on (`actors.actor.check_segment`), is refused
+    and counted; a segment acted for another learner incarnation, or with a version this learner has not
+    published yet, is `stale` (left over from before a learner restart) and dropped."""
 
-    def __init__(self):
+    def __init__(self, layout: dict | None = None, learner: int | None = None, refused: Refusals | None = None):
         self.fifo: queue.SimpleQueue = queue.SimpleQueue()
+        self.layout, self.learner = layout, learner
         self.next_seq: dict[tuple, int] = {}
         self.missing: dict[tuple, set] = defaultdict(set)
-        self.received = self.frames = self.duplicates = self.gaps = self.late = self.malformed = 0
+        self.received = self.frames = self.duplicates = self.gaps = self.late = self.stale = 0
+        self.refused = refused or Refusals("learner")
 
     def on_sample(self, sample) -> None:  # Zenoh thread: enqueue only
         self.fifo.put(sample.payload.to_bytes())
 
     def accept(self, msg: P.RolloutBatch) -> bool:
         src = (msg.actor_id, msg.info.get("incarnation", 0))
-        nxt = self.next_seq.get(src, 0)
+        nxt = self.next_seq.get(src, msg.seq)
         if msg.seq >= nxt:
             if msg.seq > nxt:
                 self.gaps += msg.seq - nxt
@@ -87,8 +102,11 @@ class Inbox:
         self.frames += len(msg.policy_version)
         return True
 
-    def drain(self, timeout: float = 0.0, limit: int = 10_000) -> list[P.RolloutBatch]:
-        """New segments in arrival order; waits up to `timeout` s for the first."""
+    def drain(self, timeout: float = 0.0, limit: int = 10_000, version: int | None = None) -> list[P.RolloutBatch]:
+        """New segments in arrival order; waits up to `timeout` s for the first. `version`: the learner's
+        current one (newer frames are stale)."""
+        from actors.actor import check_segment
+
         out = []
         for _ in range(limit):
             try:
@@ -97,13 +115,23 @@ class Inbox:
                 break
             try:
                 msg = P.decode(raw, expect=P.RolloutBatch)
+                if self.layout is not None:
+                    check_segment(msg, self.layout)
             except P.ProtocolError as e:
-                self.malformed += 1
-                print(f"[learner] dropped a malformed rollout: {e}", file=sys.stderr, flush=True)
+                self.refused.add("rollouts", e)
                 continue
-            if self.accept(msg):
+            if not self.accept(msg):  # a duplicate (stale ones count in the sequence too: no false gaps)
+                continue
+            if self._stale(msg, version):
+                self.stale += 1
+            else:
                 out.append(msg)
         return out
+
+    def _stale(self, msg: P.RolloutBatch, version: int | None) -> bool:
+        if self.learner is not None and msg.info.get("learner") != self.learner:
+            return True
+        return version is not None and len(msg.policy_version) > 0 and int(msg.policy_version.max()) > version
 
 
 class SegmentBuffer:
@@ -146,7 +174,7 @@ ENV_RATE_WINDOW = 10.0
 class Telemetry:
     """Worker and actor metrics (FIFO from a callback), worker liveliness; aggregated per logging window."""
 
-    def __init__(self):
+    def __init__(self, refused: Refusals | None = None):
         self.fifo: queue.SimpleQueue = queue.SimpleQueue()
         self.workers_alive: set[str] = set()
         self.actors: dict[str, tuple[float, dict]] = {}  # id → (receipt time, latest values)
@@ -155,6 +183,9 @@ class Telemetry:
         self._win = defaultdict(float)
         self._p50: list[float] = []
         self._p95: list[float] = []
+        self.launcher: dict = {}
+        """The launcher's latest Metrics values (restarts per role, see deploy.supervisor)."""
+        self.refused = refused or Refusals("learner")
 
     def on_metrics(self, sample) -> None:  # Zenoh thread
         self.fifo.put(("m", sample.payload.to_bytes()))
@@ -174,27 +205,31 @@ class Telemetry:
                 (self.workers_alive.add if ev[2] else self.workers_alive.discard)(ev[1])
                 continue
             try:
-                m = P.decode(ev[1], expect=P.Metrics)
-            except P.ProtocolError:
-                continue
-            now = time.monotonic()
-            if m.role == "worker":
-                self.workers[m.id] = (now, m.values)
-                v = m.values
-                self._win["served"] += float(v.get("window_served", 0))
-                self._win["window"] += float(v.get("window", 0))
-                self._win["busy"] += float(v.get("busy_fraction", 0)) * float(v.get("window", 0))
-                if v.get("window_served", 0):
-                    self._p50.append(float(v["solve_p50"]))
-                    self._p95.append(float(v["solve_p95"]))
-            elif m.role == "actor":
-                self.actors[m.id] = (now, m.values)
-                hist = self._steps.setdefault(m.id, deque())
-                sent = float(m.time) if isinstance(m.time, (int, float)) and math.isfinite(m.time) else now
-                if isinstance(m.values.get("env_steps"), (int, float)) and (not hist or sent > hist[-1][0]):
-                    hist.append((sent, float(m.values["env_steps"])))  # the sender's clock: reports that queued
-                while len(hist) > 1 and hist[0][0] < sent - ENV_RATE_WINDOW:  # while the learner was busy
-                    hist.popleft()  # arrive together but were sent a second apart
+                self._metrics(P.decode(ev[1], expect=P.Metrics))
+            except Exception as e:  # ProtocolError, or a value of the wrong kind: untrusted input never raises
+                self.refused.add("metrics", e)
+
+    def _metrics(self, m: P.Metrics) -> None:
+        now, v = time.monotonic(), m.values
+        if m.role == "worker":
+            self.workers[m.id] = (now, v)
+            window = number(v, "window")
+            self._win["served"] += number(v, "window_served")
+            self._win["window"] += window
+            self._win["busy"] += number(v, "busy_fraction") * window
+            if number(v, "window_served"):
+                self._p50.append(number(v, "solve_p50"))
+                self._p95.append(number(v, "solve_p95"))
+        elif m.role == "actor":
+            self.actors[m.id] = (now, v)
+            hist = self._steps.setdefault(m.id, deque())
+            sent = number({"t": m.time}, "t", now)
+            if "env_steps" in v and (not hist or sent > hist[-1][0]):
+                hist.append((sent, number(v, "env_steps")))  # the sender's clock: reports that queued while
+            while len(hist) > 1 and hist[0][0] < sent - ENV_RATE_WINDOW:  # the learner was busy arrive
+                hist.popleft()  # together but were sent a second apart
+        elif m.role == "launcher":
+            self.launcher = v
 
     def fresh(self, table: dict, age: float = 3.0) -> list[dict]:
         now = time.monotonic()
@@ -212,7 +247,7 @@ class Telemetry:
             if len(hist) > 1 and hist[-1][0] > hist[0][0]:
                 rate += max(0.0, hist[-1][1] - hist[0][1]) / (hist[-1][0] - hist[0][0])
             else:
-                rate += float(values.get("env_steps_s", 0.0))
+                rate += number(values, "env_steps_s")
         return rate
 
     def snapshot(self) -> dict[str, float]:
@@ -230,12 +265,27 @@ class Telemetry:
         out["rollout/actors_reporting"] = float(len(actors))
         if actors:
             out["perf/env_steps_s"] = self.env_steps_rate()
-            out["pool/in_flight"] = sum(a.get("dispatcher_in_flight", 0.0) for a in actors)
+            out["pool/in_flight"] = sum(number(a, "dispatcher_in_flight") for a in actors)
             for k in DISPATCH_COUNTERS:  # totals since the actors started
-                out[f"pool/{k}"] = float(sum(a.get(f"dispatcher_{k}", 0) for a in actors))
+                out[f"pool/{k}"] = sum(number(a, f"dispatcher_{k}") for a in actors)
             if "perf/feasibility_requests_s" not in out:  # kinematic runs: the actors' own checks
-                out["perf/feasibility_requests_s"] = sum(a.get("feasibility_requests_s", 0.0) for a in actors)
+                out["perf/feasibility_requests_s"] = sum(number(a, "feasibility_requests_s") for a in actors)
+        out.update(self.health())
         self._win, self._p50, self._p95 = defaultdict(float), [], []
+        return out
+
+    def health(self) -> dict[str, float]:
+        """bus/refused/<family> (refused messages: this learner's own and the latest totals of the actors and
+        workers reporting) and supervision/restarts/<role> (the launcher's counts)."""
+        refused = defaultdict(float, {k: float(v) for k, v in self.refused.counts.items()})
+        for _, values in (*self.actors.values(), *self.workers.values()):
+            for k in values:
+                if k.startswith("refused_"):
+                    refused[k[len("refused_"):]] += number(values, k)
+        out = {f"bus/refused/{k}": v for k, v in refused.items()}
+        for k in self.launcher:
+            if k.startswith("restarts_"):
+                out[f"supervision/restarts/{k[len('restarts_'):]}"] = number(self.launcher, k)
         return out
 
 
@@ -243,22 +293,25 @@ class Telemetry:
 class WeightsServer:
     """Queryable answering the newest `Weights`, and the publisher of each new version."""
 
-    def __init__(self, bus, run: str):
+    def __init__(self, bus, run: str, learner: int = 0):
         from zenoh.handlers import Callback
 
-        self.key_latest = P.keys.latest_weights(run)
+        self.key_latest, self.learner = P.keys.latest_weights(run), learner
         self._payload = b""
         self.pub = bus.publisher(P.keys.weights(run))
         bus.queryable(self.key_latest, Callback(self._on_query))
 
-    def _on_query(self, query) -> None:  # Zenoh thread
+    def _on_query(self, query) -> None:  # Zenoh thread; the query's payload, if any, is ignored
         payload = self._payload
-        with query:
-            if payload:
-                query.reply(self.key_latest, payload)
+        try:
+            with query:
+                if payload:
+                    query.reply(self.key_latest, payload)
+        except Exception as e:  # the querier gave up, or the session is closing
+            print(f"[learner] latest-weights reply failed: {e}", file=sys.stderr, flush=True)
 
     def publish(self, weights: dict, version: int) -> None:
-        self._payload = P.encode(P.Weights(version, weights))
+        self._payload = P.encode(P.Weights(version, weights, self.learner))
         self.pub.put(self._payload)
 
 
@@ -366,10 +419,23 @@ class LearnerProcess:
             json.dump({"train": asdict(cfg), "policy": asdict(self.learner.policy_cfg),
                        "ppo": asdict(self.learner.cfg),
                        "distributed": {"run": a.run, "max_policy_lag": a.max_policy_lag}}, f, indent=1)
-        self.inbox, self.tele = Inbox(), Telemetry()
+        from actors.actor import segment_layout
+        from common.config import EnvConfig
+
+        self.incarnation = int.from_bytes(os.urandom(6), "little")
+        """Random per learner process, sent with the weights: segments acted for another one are stale."""
+        self.refused = Refusals("learner")
+        layout = segment_layout(EnvConfig(kind=cfg.env, feasibility=cfg.feasibility,
+                                          **env_piles(cfg.piles_draw or (cfg.n_piles,))))
+        self.inbox = Inbox(layout, self.incarnation, self.refused)
+        self.tele = Telemetry(self.refused)
+        self.save_failures = 0
+        """Checkpoint writes that failed (disk full, ...): logged, retried after the next update, never fatal."""
         self.buffer = SegmentBuffer(cfg.frames_per_batch, a.max_policy_lag)
         self.episodes, self.clock = RunningEpisodes(100), SteadyClock()
-        self.writer = SummaryWriter(self.run_dir)
+        # a resumed learner drops the events its predecessor logged after this checkpoint (it trains them again)
+        self.writer = SummaryWriter(self.run_dir, purge_step=int(self.counters["env_steps"]) + 1 if cfg.resume
+                                    else None)
         self.plan = PlanView(cfg.env, cfg.n_piles, cfg.feasibility) if cfg.plan_every else None  # built lazily
         self.t0, self.wall0 = time.monotonic(), float(self.counters["wall"])
         self.t_metrics, self.last_lag = 0.0, float("nan")
@@ -377,7 +443,7 @@ class LearnerProcess:
         bus.subscriber(P.keys.rollouts(a.run), Callback(self.inbox.on_sample))
         bus.subscriber(P.keys.metrics(a.run), Callback(self.tele.on_metrics))
         bus.liveliness_subscriber(P.keys.workers_liveliness(a.run), Callback(self.tele.on_liveliness))
-        self.weights = WeightsServer(bus, a.run)
+        self.weights = WeightsServer(bus, a.run, self.incarnation)
         self.weights.publish(self.learner.export_weights(), self.learner.version)
 
     @property
@@ -388,7 +454,7 @@ class LearnerProcess:
         """Until total steps ("done") or a stop request ("stopped")."""
         self.status("ready")
         while not stop and not self.done:
-            for msg in self.inbox.drain(timeout=0.05):
+            for msg in self.inbox.drain(timeout=0.05, version=self.learner.version):
                 self.buffer.add(msg)
             self.tele.drain()
             segs = self.buffer.take(self.learner.version)
@@ -421,6 +487,7 @@ class LearnerProcess:
                  "rollout/policy_lag_mean": lag.mean().item(), "rollout/policy_lag_max": lag.max().item(),
                  "rollout/received_frames": self.inbox.frames, "rollout/dropped_lag": self.buffer.dropped_frames,
                  "rollout/duplicates": self.inbox.duplicates, "rollout/gaps": self.inbox.gaps,
+                 "rollout/stale": self.inbox.stale,
                  "perf/update_time_s": ustats["update_time"],
                  "perf/train_steps_s": self.clock.rates().get("train_steps_s", float("nan"))}
         _log(self.writer, step, stats, extra, self.episodes)
@@ -429,14 +496,23 @@ class LearnerProcess:
         print(f"[learner] upd {self.learner.updates:4d} | steps {step}/{self.cfg.total_steps} | update "
               f"{ustats['update_time']:.1f} s | lag {extra['rollout/policy_lag_mean']:.2f} | succ {ep.success:.2f} "
               f"rew {ep.reward:.1f}", flush=True)
-        if self.cfg.checkpoint_every and self.learner.updates % self.cfg.checkpoint_every == 0:
+        if self.save_failures or (self.cfg.checkpoint_every and self.learner.updates % self.cfg.checkpoint_every == 0):
             self.save()
         if self.plan is not None and self.learner.updates % self.cfg.plan_every == 0:
             log_plan(self.plan, self.writer, step, self.learner.actor)
 
-    def save(self) -> None:
+    def save(self) -> bool:
+        """Write the checkpoint (atomically); a failure is logged and retried after the next update."""
         self.counters["wall"] = self.wall0 + time.monotonic() - self.t0
-        self.learner.save(self.ckpt_path, extra={"counters": dict(self.counters), "train": asdict(self.cfg)})
+        try:
+            self.learner.save(self.ckpt_path, extra={"counters": dict(self.counters), "train": asdict(self.cfg)})
+        except (OSError, RuntimeError) as e:  # disk full, permissions, ...; torch wraps some write errors
+            self.save_failures += 1
+            print(f"[learner] checkpoint write failed ({self.save_failures} in a row), the previous one stays; "
+                  f"retrying after the next update: {e}", file=sys.stderr, flush=True)
+            return False
+        self.save_failures = 0
+        return True
 
     def status(self, state: str) -> None:
         detail = {"env_steps": int(self.counters["env_steps"]), "updates": self.learner.updates,
@@ -454,7 +530,8 @@ class LearnerProcess:
              "duplicates": ib.duplicates, "gaps": ib.gaps, "workers_alive": len(self.tele.workers_alive),
              "actors_reporting": len(actors), "env_steps_s": self.tele.env_steps_rate(),
              "success_rate": ep.success, "episode_reward": ep.reward, "episodes": ep.total,
-             "policy_lag_mean": self.last_lag, **self.clock.rates()}
+             "policy_lag_mean": self.last_lag, "stale": ib.stale, "learner": self.incarnation,
+             "checkpoint_failures": self.save_failures, **self.refused.metrics(), **self.clock.rates()}
         v = {k: (None if isinstance(x, float) and not math.isfinite(x) else x) for k, x in v.items()}
         self.bus.put(P.keys.metrics(self.a.run, "learner", LEARNER_ID),
                      P.encode(P.Metrics("learner", LEARNER_ID, time.time(), v)), block=False)

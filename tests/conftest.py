@@ -20,6 +20,29 @@ from common.bus import free_endpoint, open_session, router  # noqa: E402
 
 _runs = itertools.count()
 
+UNCAPPED = {"max_cpu_time": 10.0, "max_wall_time": 30.0}
+"""TFMConfig overrides that lift the fast mode's CPU/wall caps. The caps are a property of the machine (a slow
+CI host spent 0.3 CPU s on 27 iterations of an infeasible solve and answered time_limit), so tests that assert
+the model's physics or its agreement with the reference lift them; the caps have their own test
+(test_tfm.py::test_time_limit_is_its_own_reason)."""
+
+
+@pytest.fixture(scope="session")
+def fast():
+    """The fast mode with the training settings (iteration cap, tolerance, certificate), time caps lifted."""
+    from common.config import TFMConfig
+    from feasibility_workers.tfm import TFM
+
+    return TFM(tfm_cfg=TFMConfig(**UNCAPPED), mode="fast")
+
+
+@pytest.fixture(scope="session")
+def reference():
+    """The reference mode (tight tolerance, no caps) that the fast mode is validated against."""
+    from feasibility_workers.tfm import TFM
+
+    return TFM(mode="reference")
+
 
 @pytest.fixture
 def zenoh_hub():

@@ -20,16 +20,6 @@ MUS = (None, 0.2, 0.1)
 
 
 @pytest.fixture(scope="module")
-def fast() -> TFM:
-    return TFM()
-
-
-@pytest.fixture(scope="module")
-def reference() -> TFM:
-    return TFM(mode="reference")
-
-
-@pytest.fixture(scope="module")
 def recorded() -> list[TransitionRequest]:
     return record_requests(2000, seed=11)
 

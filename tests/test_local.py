@@ -1,6 +1,6 @@
 """`python -m deploy.local` end to end: a short tfm run (router in the launcher, learner, actor, two workers)
-exits 0, leaves no process behind and writes the learner's and the pool's scalars; a worker killed mid-run does
-not stop the run; SIGTERM stops everything in order with a final checkpoint and exit 0."""
+exits 0, leaves no process behind and writes the learner's and the pool's scalars; kill -9 of any child is healed
+by a restart (the chaos test); SIGINT/SIGTERM stop everything in order with a final checkpoint and exit 0."""
 
 from __future__ import annotations
 
@@ -44,11 +44,12 @@ class Launcher:
                                         daemon=True)
         self._reader.start()
 
-    def wait_for(self, pattern: str, timeout: float, at_least: int | None = None) -> re.Match:
-        """The first output line matching `pattern` (whose group 1, if `at_least` is given, is ≥ at_least)."""
+    def wait_for(self, pattern: str, timeout: float, at_least: int | None = None, since: int = 0) -> re.Match:
+        """The first output line from line `since` on matching `pattern` (whose group 1, if `at_least` is given,
+        is ≥ at_least)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            for line in list(self.lines):
+            for line in self.lines[since:]:
                 m = re.search(pattern, line)
                 if m and (at_least is None or int(m.group(1)) >= at_least):
                     return m
@@ -58,8 +59,9 @@ class Launcher:
         pytest.fail(f"no line matching {pattern!r}:\n{self.output}")
 
     def pids(self) -> dict[str, int]:
+        """name → pid of its latest process (started or restarted)."""
         return {m.group(1): int(m.group(2)) for line in self.lines
-                for m in [re.search(r"started (.+) \(pid (\d+)\)", line)] if m}
+                for m in [re.search(r"(?:started|restarted) (.+) \(pid (\d+)[;)]", line)] if m}
 
     def wait(self, timeout: float) -> int:
         code = self.proc.wait(timeout)
@@ -115,27 +117,40 @@ def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     assert state["counters"]["updates"] == 4 and state["extra"]["counters"]["env_steps"] == 256
 
 
-def test_killed_worker_does_not_stop_the_run_and_sigterm_stops_in_order(tmp_path):
-    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "1000000", "--checkpoint-every", "1000")
+def test_kill_9_of_worker_actor_and_learner_is_healed(tmp_path):
+    """Chaos: kill -9 a worker, the actor, the learner and the other worker, one after the other, each once its
+    predecessor is back. Every one is restarted (the learner with --resume), the run still reaches --total-steps
+    and exits 0; no segment is trained twice and the learner never trains more env steps than the actors
+    shipped frames; the restarts reach local_summary.json and TensorBoard."""
+    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "2560", "--checkpoint-every", "2",
+                   "--no-actor-certificate")
+    victims = ["worker w0", "actor a0", "learner", "worker w1"]
     try:
-        run.wait_for(r"\[local\] upd +(\d+) ", 240, at_least=2)  # one line per tick: updates may be skipped
-        pids = run.pids()
-        os.kill(pids["worker w0"], signal.SIGKILL)
-        run.wait_for(r"worker w0 died \(exit -9\); the run goes on", 30)
-        m = run.wait_for(r"\[local\] upd +(\d+) .*workers 1/2", 120)
-        updates_before = int(m.group(1))
-        run.proc.send_signal(signal.SIGTERM)
+        run.wait_for(r"\[local\] upd +(\d+) ", 240, at_least=2)
+        for i, name in enumerate(victims):
+            os.kill(run.pids()[name], signal.SIGKILL)
+            run.wait_for(rf"\[local\] {name} died \(exit -9\)", 30)
+            run.wait_for(rf"\[local\] restarted {name} \(pid", 30)
+            since = len(run.lines)  # an update after the restart before the next kill
+            last = int(run.wait_for(r"\[local\] upd +(\d+) ", 240, since=since).group(1))
+            run.wait_for(r"\[local\] upd +(\d+) ", 240, at_least=last + 1, since=since)
         code = run.wait(300)
         assert code == 0, run.output
-        assert all(gone(p) for p in pids.values()), "no process left behind"
+        assert all(gone(p) for p in run.pids().values()), "no process left behind"
     finally:
         run.kill()
-    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
-    assert state["counters"]["updates"] >= max(3, updates_before), "the learner wrote a final checkpoint"
     summary = json.loads((tmp_path / "run" / "local_summary.json").read_text())
-    assert summary["reason"] == "interrupted" and summary["learner_state"] == "stopped", run.output
-    codes = {n: c["exit_code"] for n, c in summary["children"].items()}
-    assert codes == {"learner": 0, "actor a0": 0, "worker w0": -9, "worker w1": 0}, codes
+    assert summary["reason"] == "learner done" and summary["learner_state"] == "done", run.output
+    assert summary["restarts"] == {"learner": 1, "actor": 1, "worker": 2}, summary["restarts"]
+    assert summary["given_up"] == []
+    ledger = summary["ledger"]
+    assert ledger["duplicates"] == 0 and ledger["learner_incarnations"] == 2 and ledger["actor_incarnations"] == 2
+    assert 2560 <= ledger["env_steps_trained"] <= ledger["frames_shipped"], ledger
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
+    assert state["extra"]["counters"]["env_steps"] == ledger["env_steps_trained"]
+    tags = read_scalars(tmp_path / "run")
+    assert max(e.value for e in tags["supervision/restarts/learner"]) == 1
+    assert max(e.value for e in tags["supervision/restarts/worker"]) >= 1
 
 
 def test_children_die_with_a_killed_launcher(tmp_path):

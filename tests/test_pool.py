@@ -305,3 +305,33 @@ def test_recorded_requests_are_what_actors_send(tfm):
     assert len({round(float(r.stance_feet[:, 2].std()), 6) for r in reqs[4:8]}) > 1, "E2 piles have heights"
     again = record_requests(12, seed=3)
     assert all((a.com1 == b.com1).all() and (a.swing_feet == b.swing_feet).all() for a, b in zip(reqs, again))
+
+
+def test_malformed_and_oversize_queries_do_not_wait_behind_solves(zenoh_hub, run_name, tfm, requests):
+    """A worker busy with slow solves answers a malformed or oversize query at once: its reply arrives before
+    the replies of the good queries sent just ahead of it, and the good ones are still answered."""
+    with open_session(zenoh_hub) as wbus, open_session(zenoh_hub) as qbus:
+        worker = Worker(wbus, run_name, "slow", tfm=_SlowTFM(tfm, 0.5)).start()
+        key = P.keys.worker(run_name, "slow")
+        try:
+            time.sleep(0.3)
+            order, lock, done = [], threading.Lock(), threading.Semaphore(0)
+
+            def ask(name, payload):
+                def got(reply):
+                    with lock:
+                        order.append((name, reply.ok is not None))
+                qbus.get(key, Callback(got, done.release), payload=payload, timeout=10.0)
+
+            for i in range(2):
+                ask(f"good{i}", P.encode(P.FeasibilityRequest.of(i, requests[i])))
+            time.sleep(0.1)  # both queued: the first is being solved
+            ask("garbage", b"\x93not msgpack")
+            ask("oversize", bytes(P.MAX_BYTES["feas_req"] + 1))
+            for _ in range(4):
+                assert done.acquire(timeout=15)
+        finally:
+            worker.stop()
+    assert [n for n, _ in order[:2]] == ["garbage", "oversize"] and not any(ok for _, ok in order[:2]), order
+    assert sorted(order[2:]) == [("good0", True), ("good1", True)], order
+    assert worker.malformed == 2 and worker.refused.counts == {"worker": 2}

@@ -192,10 +192,10 @@ def test_malformed_or_misfit_weights_are_refused_not_fatal(zenoh_hub, run_name, 
         for i, payload in enumerate((b"\x93garbage", P.encode(P.Status("x", "y", 0.0, "s")))):
             pub.put(payload)
             deadline = time.monotonic() + 5.0
-            while follower.refused <= i and time.monotonic() < deadline:
+            while follower.refused.total <= i and time.monotonic() < deadline:
                 assert follower.newest() is None  # never raises, never returns a bad message
                 time.sleep(0.05)
-        assert follower.refused == 2
+        assert follower.refused.total == 2
         pub.put(P.encode(P.Weights(4, misfit)))
         w = _wait_weights(follower, 4, timeout=5.0)  # well-formed on the wire, but not this policy's shapes
         with pytest.raises(ValueError, match="do not fit"):
@@ -333,6 +333,8 @@ def test_learner_process_trains_dedupes_and_drops_stale_frames(zenoh_hub, run_na
             follower = WeightsFollower(bus, run_name)
             first = follower.first(threading.Event())
             assert first.version == 0
+            for m in segs:  # acted for this learner (an actor stamps the incarnation of the weights it acts with)
+                m.info["learner"] = first.learner
             pub = bus.publisher(P.keys.rollouts(run_name, "a0"))
             time.sleep(0.5)
             for m in segs[:2]:
@@ -394,3 +396,112 @@ def test_actor_reports_reach_tensorboard_across_a_slow_update(zenoh_hub, run_nam
     tags = read_scalars(tmp_path / "L")
     got = {t: tags[t][0].value for t in ("perf/env_steps_s", "pool/in_flight", "pool/retries", "pool/gave_up")}
     assert got == {"perf/env_steps_s": 12.5, "pool/in_flight": 3.0, "pool/retries": 2.0, "pool/gave_up": 1.0}
+
+
+# ----- untrusted input and restarts ---------------------------------------------------------------------------
+def test_segments_are_checked_against_the_layout_before_training(tfm):
+    """A real segment passes `check_segment`; one that decodes but cannot be trained on is refused, with the
+    entry named: indices out of range, NaN, an entry missing, another field size, actions outside [-1, 1]."""
+    import dataclasses
+
+    from actors.actor import check_segment, segment_layout
+
+    segs = []
+    run_until(make_local_actor(tfm, "a0", segs.append, n_envs=1, segment=8), 1)
+    layout = segment_layout(ENV)
+    good = P.decode(P.encode(segs[0]), expect=P.RolloutBatch)
+    check_segment(good, layout)
+    f, fl = good.frames, good.fields
+    bad = {
+        "local_idx": {**f, "local_idx": np.full_like(f["local_idx"], ENV.max_piles)},
+        "next.reward": {**f, "next.reward": np.full_like(f["next.reward"], np.nan)},
+        "entries": {k: v for k, v in f.items() if k != "action"},
+        "action": {**f, "action": f["action"] * 0 + 1.5},
+    }
+    for what, frames in bad.items():
+        with pytest.raises(P.ProtocolError, match=what):
+            check_segment(dataclasses.replace(good, frames=frames), layout)
+    with pytest.raises(P.ProtocolError, match="fields.piles"):
+        check_segment(dataclasses.replace(good, fields={**fl, "piles": fl["piles"][:, :10]}), layout)
+
+
+def test_inbox_drops_segments_of_another_learner_and_from_the_future():
+    """After a learner restart: segments acted for the old learner (another incarnation) or with versions the
+    new one has not published are stale; a source first seen at seq > 0 records no gap."""
+    inbox = Inbox(learner=11)
+    mk = lambda seq, learner=11, v=0: P.encode(P.RolloutBatch(  # noqa: E731
+        "a0", seq, np.full(1, v, np.int64), {"x": np.zeros(1)}, {"f": np.zeros(1)}, np.zeros(1, np.int32),
+        {"incarnation": 7, "learner": learner}))
+    for payload in (mk(40), mk(41, learner=10), mk(42, v=5), mk(43), b"\x93garbage"):
+        inbox.fifo.put(payload)
+    got = inbox.drain(version=3)
+    assert [m.seq for m in got] == [40, 43] and inbox.stale == 2 and inbox.gaps == 0
+    assert inbox.refused.counts == {"rollouts": 1}
+
+
+def test_a_new_learner_discards_the_frames_acted_for_the_old_one(tfm):
+    """Weights from another learner incarnation: the unfinished segments' frames are dropped (the new learner
+    would find them stale), later segments carry the new incarnation and start clean."""
+    segs = []
+    actor = make_local_actor(tfm, "a0", segs.append, n_envs=2, segment=8)
+    actor.set_weights(export_actor_weights(actor.policy, 3), learner=1)
+    run_until(actor, 1)
+    while not any(e.frames for e in actor.envs):
+        actor.step()
+    held = sum(len(e.frames) for e in actor.envs)
+    assert segs[0].info["learner"] == 1
+    actor.frames_ahead = 1  # throttled now: a new learner's weights must release the actor ...
+    assert actor.throttled
+    actor.set_weights(export_actor_weights(actor.policy, 3), learner=2)  # ... even at the version it holds
+    assert actor.discarded == held and all(not e.frames for e in actor.envs) and not actor.throttled
+    actor.frames_ahead = 0
+    n = len(segs)
+    run_until(actor, n + 2)
+    assert all(m.info["learner"] == 2 for m in segs[n:])
+
+
+def test_weights_going_back_from_the_same_learner_are_refused(zenoh_hub, run_name):
+    with open_session(zenoh_hub) as lbus, open_session(zenoh_hub) as abus:
+        follower = WeightsFollower(abus, run_name)
+        pub = lbus.publisher(P.keys.weights(run_name))
+        time.sleep(0.3)
+        w = export_actor_weights(make_actor(POLICY), 0)
+        pub.put(P.encode(P.Weights(5, w, 1)))
+        follower.loaded(_wait_weights(follower, 5, timeout=10))
+        pub.put(P.encode(P.Weights(4, w, 1)))  # back, same learner: refused
+        deadline = time.monotonic() + 5
+        while not follower.refused.total and time.monotonic() < deadline:
+            assert follower.newest() is None
+            time.sleep(0.05)
+        assert follower.refused.counts == {"weights": 1}
+        pub.put(P.encode(P.Weights(2, w, 9)))  # back, another learner: a restart, accepted
+        assert _wait_weights(follower, 0, timeout=10).learner == 9
+
+
+def test_failed_checkpoint_write_is_logged_and_retried(zenoh_hub, run_name, tfm, tmp_path, monkeypatch, capsys):
+    """Disk full at a checkpoint: the update goes on, the error is logged, the next update writes it."""
+    from learner.learner import LearnerProcess, parse_args
+
+    segs = []
+    run_until(make_local_actor(tfm, "a0", segs.append, n_envs=1, segment=8), 4)
+    cfg, a = parse_args(["--endpoint", zenoh_hub, "--run", run_name, "--feasibility", "kinematic", "--total-steps",
+                         "32", "--frames-per-batch", "16", "--epochs", "1", "--mini-batch", "16", "--threads", "1",
+                         "--checkpoint-every", "1", "--plan-every", "0", "--logdir", str(tmp_path), "--name", "L"])
+    with open_session(zenoh_hub) as bus:
+        lp = LearnerProcess(cfg, a, bus)
+        real, calls = lp.learner.save, []
+
+        def disk_full_once(path, extra=None):
+            calls.append(path)
+            if len(calls) == 1:
+                raise OSError(28, "No space left on device")
+            return real(path, extra=extra)
+
+        monkeypatch.setattr(lp.learner, "save", disk_full_once)
+        lp.train(segs[:2])
+        assert lp.save_failures == 1 and not os.path.exists(lp.ckpt_path)
+        assert "checkpoint write failed" in capsys.readouterr().err
+        lp.train(segs[2:])
+        assert lp.save_failures == 0 and len(calls) == 2
+        lp.writer.close()
+    assert torch.load(lp.ckpt_path, weights_only=True)["extra"]["counters"]["env_steps"] == 32

@@ -16,24 +16,17 @@ from common.robot import TRIPODS, Hexapod, euler_to_matrix
 from common.transition import Reason, Stage, TransitionRequest
 from feasibility_workers.tfm import TFM, endpoint_check, euler_rate_inverse, validate
 
+from conftest import UNCAPPED
+
 G = 9.81
 
 
 # ----- fixtures and request builders -------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def fast() -> TFM:
-    return TFM(mode="fast")
-
-
-@pytest.fixture(scope="module")
 def nlp_only() -> TFM:
-    """The fast mode without the certificate stage: every kinematically valid request is solved."""
-    return TFM(tfm_cfg=TFMConfig(certificate=False), mode="fast")
-
-
-@pytest.fixture(scope="module")
-def reference() -> TFM:
-    return TFM(mode="reference")
+    """The fast mode without the certificate stage (and without time caps, as `fast`): every kinematically
+    valid request is solved."""
+    return TFM(tfm_cfg=TFMConfig(certificate=False, **UNCAPPED), mode="fast")
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,50 @@
+"""Every message from the bus is untrusted input. What a process loop uses to read it without ever raising:
+
+- `Refusals`: per-key-family counters of refused messages (malformed, oversize, not fitting, out of order) with
+  a log line at most every `period` seconds; `metrics()` gives them as `refused_<family>` for the role's Metrics.
+- `number`: a finite float from a decoded map, or a default (a peer may put a string where a number belongs).
+
+Size caps per message type are part of decoding (`common.protocol.MAX_BYTES`, checked before any unpacking).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+FAMILIES = ("worker", "weights", "latest_weights", "rollouts", "metrics", "status", "replies")
+"""Key families of the bus (common.protocol.keys): what a refusal is counted under."""
+
+
+class Refusals:
+    """Counts refused messages per key family; logs the first and then at most one line per `period` s."""
+
+    def __init__(self, who: str, period: float = 10.0, out=None):
+        self.who, self.period, self.out = who, period, out
+        self.counts: dict[str, int] = {}
+        self._last_log = -math.inf
+
+    def add(self, family: str, why: object) -> None:
+        self.counts[family] = self.counts.get(family, 0) + 1
+        now = time.monotonic()
+        if now - self._last_log >= self.period:
+            self._last_log = now
+            print(f"[{self.who}] refused a {family} message ({self.total} refused so far: {self.counts}): "
+                  f"{str(why)[:300]}", file=self.out or sys.stderr, flush=True)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def metrics(self) -> dict[str, int]:
+        return {f"refused_{k}": v for k, v in self.counts.items()}
+
+
+def number(values: dict, key: str, default: float = 0.0) -> float:
+    """values[key] as a finite float; `default` when it is missing, not a number (bool included) or not finite."""
+    v = values.get(key, default) if isinstance(values, dict) else default
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return default
+    v = float(v)
+    return v if math.isfinite(v) else default
