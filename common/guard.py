@@ -1,7 +1,9 @@
 """Every message from the bus is untrusted input. What a process loop uses to read it without ever raising:
 
-- `Refusals`: per-key-family counters of refused messages (malformed, oversize, not fitting, out of order) with
-  a log line at most every `period` seconds; `metrics()` gives them as `refused_<family>` for the role's Metrics.
+- `Refusals`: counters of refused messages (malformed, oversize, not fitting, out of order) per key family of
+  `common.protocol.keys` (worker, weights, latest_weights, rollouts, metrics; status messages count under
+  metrics), with a log line at most every `period` seconds; `metrics()` gives them as `refused_<family>` for
+  the role's Metrics.
 - `number`: a finite float from a decoded map, or a default (a peer may put a string where a number belongs).
 
 Size caps per message type are part of decoding (`common.protocol.MAX_BYTES`, checked before any unpacking).
@@ -12,10 +14,6 @@ from __future__ import annotations
 import math
 import sys
 import time
-
-FAMILIES = ("worker", "weights", "latest_weights", "rollouts", "metrics", "status", "replies")
-"""Key families of the bus (common.protocol.keys): what a refusal is counted under."""
-
 
 class Refusals:
     """Counts refused messages per key family; logs the first and then at most one line per `period` s."""

@@ -44,8 +44,11 @@ def test_codec_round_trip_nested():
     np.testing.assert_array_equal(out["list"][6][0], np.ones(2))
     assert out["np_scalar"] == 1.5 and isinstance(out["np_scalar"], float)
     np.testing.assert_array_equal(out["nested"]["deeper"]["a"], value["nested"]["deeper"]["a"])
-    out["f64"][0, 0] = -1.0  # decoded arrays are writable and own their memory
-    assert out["f64"].flags.owndata or out["f64"].base is not None
+    assert all(out[k].flags.writeable and out[k].flags.owndata for k in ("f64", "i16", "zero_d")), \
+        "decoded arrays are writable and own their memory (no view of the received buffer)"
+    before = value["f64"][0, 0]
+    out["f64"][0, 0] = -1.0
+    assert value["f64"][0, 0] == before
 
 
 def test_codec_torch_tensors():

@@ -415,7 +415,8 @@ def near_boundary_set(reference, robot, n_cases, per_case, seed):
 
 def test_fast_agrees_with_reference_near_the_boundary(fast, reference, robot):
     cases = near_boundary_set(reference, robot, n_cases=25, per_case=8, seed=7)
-    assert len(cases) >= 200
+    straddling = sum(len({v for _, v in cases[i:i + 8]}) == 2 for i in range(0, len(cases), 8))
+    assert straddling >= 12, f"only {straddling} of 25 moves have durations on both sides of their flip point"
     fast_verdicts = np.array([fast.check(r).feasible for r, _ in cases])
     ref_verdicts = np.array([v for _, v in cases])
     assert 0.2 < ref_verdicts.mean() < 0.8  # the set really straddles the boundary
