@@ -4,6 +4,7 @@ by a restart (the chaos test); SIGINT/SIGTERM stop everything in order with a fi
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -118,30 +119,49 @@ def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
 
 
 def test_kill_9_of_worker_actor_and_learner_is_healed(tmp_path):
-    """Chaos: kill -9 a worker, the actor, the learner and the other worker, one after the other, each once its
-    predecessor is back. Every one is restarted (the learner with --resume), the run still reaches --total-steps
-    and exits 0; no segment is trained twice and the learner never trains more env steps than the actors
-    shipped frames; the restarts reach local_summary.json and TensorBoard."""
+    """Chaos: kill -9 a worker every ~10 s (w0 and w1 in turn) while the actor and then the learner are killed
+    once each, each once the previous one is back and training again. Every one is restarted (the
+    learner with --resume), the run still reaches --total-steps and exits 0; no segment is trained twice and the
+    learner never trains more env steps than the actors shipped frames; the restarts reach local_summary.json
+    and TensorBoard."""
     run = Launcher(tmp_path, "--workers", "2", "--total-steps", "2560", "--checkpoint-every", "2",
                    "--no-actor-certificate")
-    victims = ["worker w0", "actor a0", "learner", "worker w1"]
+    stop = threading.Event()
+
+    def kill_workers():
+        for i in itertools.count():
+            if stop.wait(10.0):
+                return
+            try:
+                os.kill(run.pids()[f"worker w{i % 2}"], signal.SIGKILL)
+            except (KeyError, ProcessLookupError):  # not started yet, or already dead and reaped
+                pass
+
     try:
         run.wait_for(r"\[local\] upd +(\d+) ", 240, at_least=2)
-        for i, name in enumerate(victims):
+        threading.Thread(target=kill_workers, daemon=True).start()
+        for name in ("actor a0", "learner"):
             os.kill(run.pids()[name], signal.SIGKILL)
             run.wait_for(rf"\[local\] {name} died \(exit -9\)", 30)
             run.wait_for(rf"\[local\] restarted {name} \(pid", 30)
             since = len(run.lines)  # an update after the restart before the next kill
             last = int(run.wait_for(r"\[local\] upd +(\d+) ", 240, since=since).group(1))
             run.wait_for(r"\[local\] upd +(\d+) ", 240, at_least=last + 1, since=since)
+        stop.set()  # the worker kills end with the learner's: the run finishes with what it has
         code = run.wait(300)
         assert code == 0, run.output
         assert all(gone(p) for p in run.pids().values()), "no process left behind"
     finally:
+        stop.set()
         run.kill()
     summary = json.loads((tmp_path / "run" / "local_summary.json").read_text())
     assert summary["reason"] == "learner done" and summary["learner_state"] == "done", run.output
-    assert summary["restarts"] == {"learner": 1, "actor": 1, "worker": 2}, summary["restarts"]
+    worker_deaths = sum(bool(re.search(r"\[local\] worker w\d died \(exit -9\)", x)) for x in run.lines)
+    assert worker_deaths >= 2, run.output
+    restarts = summary["restarts"]
+    assert (restarts["learner"], restarts["actor"]) == (1, 1), restarts
+    assert worker_deaths - 1 <= restarts["worker"] <= worker_deaths, (restarts, worker_deaths)  # the last may
+    # still be in its backoff when the run ends
     assert summary["given_up"] == []
     ledger = summary["ledger"]
     assert ledger["duplicates"] == 0 and ledger["learner_incarnations"] == 2 and ledger["actor_incarnations"] == 2
