@@ -8,8 +8,8 @@ second query waits in the worker's queue). Every query gets exactly one reply: a
 `query.reply_err` with an `ErrorReply` ("malformed" for a payload that is not a valid `FeasibilityRequest` or is
 over its size cap, "busy" when the queue is full or the worker is stopping, "internal" if the TFM raised).
 "malformed" and "busy" are answered on Zenoh's thread at once (size cap, then decode: microseconds), never behind
-a solve. A bad request never kills the worker. About once a second it puts `Metrics` (requests served, busy fraction, solve-time p50/p95, errors)
-on `keys.metrics(run, "worker", id)`. SIGTERM/SIGINT: finish the current solve, answer the queued queries
+a solve. A bad request never kills the worker. About once a second it puts `Metrics` (requests served, busy
+fraction, solve-time p50/p95, errors, refused queries) on `keys.metrics(run, "worker", id)`. SIGTERM/SIGINT: finish the current solve, answer the queued queries
 "busy", close every entity, exit 0.
 
 `Worker` also runs in-process (`Worker(bus, run, wid).start()` serves on a thread) for tests and serial runs.
@@ -87,9 +87,8 @@ class Worker:
         self.served = 0
         self.errors = 0
         self.rejected_busy = 0
-        self.malformed = 0
-        """Queries answered "malformed" at once on the Zenoh thread (not in `served`: they never queue)."""
         self.refused = Refusals(f"worker {self.wid}")
+        """Queries answered "malformed" at once on the Zenoh thread (not in `served`: they never queue)."""
         self._win = _Window()
         self._last_metrics = time.monotonic()
 
@@ -112,11 +111,6 @@ class Worker:
             traceback.print_exc(file=sys.stderr)
             return False, self._error(msg.request_id, "internal", f"{type(e).__name__}: {e}")
 
-    def handle(self, payload: bytes) -> tuple[bool, bytes]:
-        """(True, FeasibilityReply bytes) or (False, ErrorReply bytes) for one request payload."""
-        msg, err = self.read(payload)
-        return (False, err) if msg is None else self.solve(msg)
-
     def _error(self, rid, code: str, message: str) -> bytes:
         return P.encode(P.ErrorReply(rid, code, message[:2000], self.wid))
 
@@ -126,9 +120,9 @@ class Worker:
         try:
             msg, err = self.read(query.payload.to_bytes() if query.payload is not None else b"")
         except Exception as e:  # nothing a peer sends may escape into Zenoh's thread
+            self.refused.add("worker", e)
             msg, err = None, self._error(None, "malformed", f"{type(e).__name__}: {e}")
         if msg is None:
-            self.malformed += 1
             self._reply(query, False, err)
             return
         with self._gate:  # no query may slip into the queue after _shutdown drained it
@@ -184,14 +178,14 @@ class Worker:
             self._win.errors += 1
 
     def metrics(self) -> dict:
-        """What is put on the bus: totals (served, errors, rejected_busy, malformed, refused_worker) and, over the window since the last put,
+        """What is put on the bus: totals (served, errors, rejected_busy, refused_worker) and, over the window since the last put,
         window (s), window_served, window_errors, busy_fraction (share of the window spent serving),
         solve_p50 / solve_p95 (s per request: decode + TFM + reply), and the queue length now."""
         w, now = self._win, time.monotonic()
         st = np.asarray(w.solve_times) if w.solve_times else np.zeros(1)
         return {
             "served": self.served, "errors": self.errors, "rejected_busy": self.rejected_busy,
-            "malformed": self.malformed, **self.refused.metrics(),
+            **self.refused.metrics(),
             "window": now - w.t0, "window_served": w.served, "window_errors": w.errors,
             "busy_fraction": min(1.0, w.busy / max(now - w.t0, 1e-9)),
             "solve_p50": float(np.percentile(st, 50)), "solve_p95": float(np.percentile(st, 95)),

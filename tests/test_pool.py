@@ -334,4 +334,4 @@ def test_malformed_and_oversize_queries_do_not_wait_behind_solves(zenoh_hub, run
             worker.stop()
     assert [n for n, _ in order[:2]] == ["garbage", "oversize"] and not any(ok for _, ok in order[:2]), order
     assert sorted(order[2:]) == [("good0", True), ("good1", True)], order
-    assert worker.malformed == 2 and worker.refused.counts == {"worker": 2}
+    assert worker.refused.counts == {"worker": 2}
