@@ -118,19 +118,27 @@ def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     assert state["counters"]["updates"] == 4 and state["extra"]["counters"]["env_steps"] == 256
 
 
+WORKER_KILL_PERIOD = 5.0
+"""Seconds between two worker kills of the chaos test (w0 and w1 in turn)."""
+
+
+def worker_deaths(run: Launcher) -> int:
+    return sum(bool(re.search(r"\[local\] worker w\d died \(exit -9\)", x)) for x in list(run.lines))
+
+
 def test_kill_9_of_worker_actor_and_learner_is_healed(tmp_path):
-    """Chaos: kill -9 a worker every ~10 s (w0 and w1 in turn) while the actor and then the learner are killed
-    once each, each once the previous one is back and training again. Every one is restarted (the
+    """Chaos: kill -9 a worker every ~5 s (w0 and w1 in turn) while the actor and then the learner are killed
+    once each, each once the previous one is back and training again (the learner after two worker kills). Every one is restarted (the
     learner with --resume), the run still reaches --total-steps and exits 0; no segment is trained twice and the
     learner never trains more env steps than the actors shipped frames; the restarts reach local_summary.json
     and TensorBoard."""
-    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "2560", "--checkpoint-every", "2",
+    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "4096", "--checkpoint-every", "2",
                    "--no-actor-certificate")
     stop = threading.Event()
 
     def kill_workers():
         for i in itertools.count():
-            if stop.wait(10.0):
+            if stop.wait(WORKER_KILL_PERIOD):
                 return
             try:
                 os.kill(run.pids()[f"worker w{i % 2}"], signal.SIGKILL)
@@ -141,6 +149,10 @@ def test_kill_9_of_worker_actor_and_learner_is_healed(tmp_path):
         run.wait_for(r"\[local\] upd +(\d+) ", 240, at_least=2)
         threading.Thread(target=kill_workers, daemon=True).start()
         for name in ("actor a0", "learner"):
+            if name == "learner":  # the learner last, once two workers have been killed and are back
+                deadline = time.monotonic() + 60
+                while worker_deaths(run) < 2 and time.monotonic() < deadline:
+                    time.sleep(0.2)
             os.kill(run.pids()[name], signal.SIGKILL)
             run.wait_for(rf"\[local\] {name} died \(exit -9\)", 30)
             run.wait_for(rf"\[local\] restarted {name} \(pid", 30)
@@ -156,16 +168,16 @@ def test_kill_9_of_worker_actor_and_learner_is_healed(tmp_path):
         run.kill()
     summary = json.loads((tmp_path / "run" / "local_summary.json").read_text())
     assert summary["reason"] == "learner done" and summary["learner_state"] == "done", run.output
-    worker_deaths = sum(bool(re.search(r"\[local\] worker w\d died \(exit -9\)", x)) for x in run.lines)
-    assert worker_deaths >= 2, run.output
+    deaths = worker_deaths(run)
+    assert deaths >= 2, run.output
     restarts = summary["restarts"]
     assert (restarts["learner"], restarts["actor"]) == (1, 1), restarts
-    assert worker_deaths - 1 <= restarts["worker"] <= worker_deaths, (restarts, worker_deaths)  # the last may
-    # still be in its backoff when the run ends
+    assert deaths - 1 <= restarts["worker"] <= deaths, (restarts, deaths)  # the last may still be in its
+    # backoff when the run ends
     assert summary["given_up"] == []
     ledger = summary["ledger"]
     assert ledger["duplicates"] == 0 and ledger["learner_incarnations"] == 2 and ledger["actor_incarnations"] == 2
-    assert 2560 <= ledger["env_steps_trained"] <= ledger["frames_shipped"], ledger
+    assert 4096 <= ledger["env_steps_trained"] <= ledger["frames_shipped"], ledger
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert state["extra"]["counters"]["env_steps"] == ledger["env_steps_trained"]
     tags = read_scalars(tmp_path / "run")
