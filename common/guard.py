@@ -4,7 +4,7 @@
   `common.protocol.keys` (worker, weights, latest_weights, rollouts, metrics; status messages count under
   metrics), with a log line at most every `period` seconds; `metrics()` gives them as `refused_<family>` for
   the role's Metrics.
-- `number`: a finite float from a decoded map, or a default (a peer may put a string where a number belongs).
+- `finite` / `number`: a finite float from a decoded value / map entry, or a default (a peer may put a string where a number belongs).
 
 Size caps per message type are part of decoding (`common.protocol.MAX_BYTES`, checked before any unpacking).
 """
@@ -39,10 +39,14 @@ class Refusals:
         return {f"refused_{k}": v for k, v in self.counts.items()}
 
 
-def number(values: dict, key: str, default: float = 0.0) -> float:
-    """values[key] as a finite float; `default` when it is missing, not a number (bool included) or not finite."""
-    v = values.get(key, default) if isinstance(values, dict) else default
+def finite(v: object, default: float = 0.0) -> float:
+    """`v` as a finite float; `default` when it is not a number (bool included) or not finite."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         return default
     v = float(v)
     return v if math.isfinite(v) else default
+
+
+def number(values: dict, key: str, default: float = 0.0) -> float:
+    """values[key] as a finite float; `default` when it is missing, not a number or not finite."""
+    return finite(values.get(key, default), default) if isinstance(values, dict) else default

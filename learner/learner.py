@@ -54,7 +54,7 @@ import torch
 
 from common import protocol as P
 from common.config import BusConfig, PolicyConfig, PPOConfig, TrainConfig, env_piles, piles_arg, run_name
-from common.guard import Refusals, number
+from common.guard import Refusals, finite, number
 from learner.plan_view import PlanView, log_plan
 
 LEARNER_ID = "learner"
@@ -223,7 +223,7 @@ class Telemetry:
         elif m.role == "actor":
             self.actors[m.id] = (now, v)
             hist = self._steps.setdefault(m.id, deque())
-            sent = number({"t": m.time}, "t", now)
+            sent = finite(m.time, now)
             if "env_steps" in v and (not hist or sent > hist[-1][0]):
                 hist.append((sent, number(v, "env_steps")))  # the sender's clock: reports that queued while
             while len(hist) > 1 and hist[0][0] < sent - ENV_RATE_WINDOW:  # the learner was busy arrive
