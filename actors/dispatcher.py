@@ -60,7 +60,7 @@ class WorkerState:
     answered: int = 0
     """Results received from it (delivered or dropped as duplicates)."""
     failed: int = 0
-    """Gets to it that ended without a result (vanished, timeout, busy, internal)."""
+    """Requests sent to it whose get ended without their result (vanished, timeout, busy, internal)."""
     suspect_until: float = 0.0
     """No new request before this monotonic time: its last get ended with 0 replies (it died or is leaving), or
     it answered "busy" (its queue is full of other dispatchers' requests)."""
@@ -88,15 +88,17 @@ class Dispatcher:
     bus: an open `Bus` (the dispatcher closes only what it declared). max_in_flight: outstanding requests per
     worker; timeout: seconds per get; max_attempts: failed dispatches before giving up (all default to `cfg`).
     busy_backoff: seconds a worker that answered "busy" gets no new request. direct: run reply callbacks on
-    Zenoh's thread (see the module docstring).
+    Zenoh's thread (see the module docstring). batch: most requests sent to one worker in one get (a
+    `FeasibilityBatch`), taken from those waiting; max_in_flight then counts gets.
     """
 
     def __init__(self, bus: Bus, run: str, cfg: BusConfig | None = None, max_in_flight: int | None = None,
                  timeout: float | None = None, max_attempts: int | None = None, busy_backoff: float = 0.05,
-                 direct: bool = True):
+                 direct: bool = True, batch: int | None = None):
         cfg = cfg or BusConfig()
         self.bus, self.run = bus, run
         self.max_in_flight = max_in_flight or cfg.max_in_flight_per_worker
+        self.batch = min(batch or cfg.dispatch_batch, P.FeasibilityBatch.MAX_REQUESTS)
         self.timeout = timeout or cfg.request_timeout
         self.max_attempts = max_attempts or cfg.max_attempts
         self.suspect_time = cfg.suspect_time
@@ -218,10 +220,12 @@ class Dispatcher:
         if kind == "alive":
             self._set_alive(ev[1], ev[2])
         elif kind == "done":
-            _, entry, attempt, w, replies = ev
+            _, sent, w, replies = ev
             for reply in replies:
-                self._on_reply(entry, attempt, w, reply)
-            self._on_done(entry, attempt, w)
+                self._on_reply(sent, w, reply)
+            w.outstanding -= 1
+            for entry, attempt in sent:
+                self._on_done(entry, attempt, w)
 
     def _set_alive(self, wid: str, alive: bool) -> None:
         w = self.workers.get(wid)
@@ -240,7 +244,7 @@ class Dispatcher:
         return min(ok, key=lambda w: (w.wid in entry.tried, w.outstanding, w.sent))
 
     def _pump(self) -> None:
-        """Send waiting requests while some worker has a free slot."""
+        """Send waiting requests while some worker has a free slot (up to `batch` of them per get)."""
         while self._waiting:
             entry = self._entries.get(self._waiting[0])
             if entry is None or entry.done:
@@ -250,32 +254,43 @@ class Dispatcher:
             if w is None:
                 return
             self._waiting.popleft()
-            self._send(entry, w)
+            batch = [entry]
+            while self._waiting and len(batch) < self.batch:
+                more = self._entries.get(self._waiting.popleft())
+                if more is not None and not more.done:
+                    batch.append(more)
+            self._send(batch, w)
 
-    def _send(self, entry: _Entry, w: WorkerState) -> None:
-        entry.attempt += 1
-        attempt = entry.attempt
-        entry.tried.add(w.wid)
+    def _send(self, entries: list[_Entry], w: WorkerState) -> None:
+        sent = []
+        for e in entries:
+            e.attempt += 1
+            e.tried.add(w.wid)
+            sent.append((e, e.attempt))
         w.outstanding += 1
-        w.sent += 1
-        payload = P.encode(P.FeasibilityRequest.of(entry.rid, entry.request, attempt))
+        w.sent += len(entries)
+        msgs = [P.FeasibilityRequest.of(e.rid, e.request, a) for e, a in sent]
+        payload = P.encode(msgs[0] if len(msgs) == 1 else P.FeasibilityBatch.of(msgs))
         ev, replies = self._events, []
-        on_done = lambda: ev.put(("done", entry, attempt, w, replies))  # noqa: E731
+        on_done = lambda: ev.put(("done", sent, w, replies))  # noqa: E731
         try:  # replies are kept with the get and handled when it ends: one event (and wake-up) per get
             self.bus.get(P.keys.worker(self.run, w.wid), Callback(replies.append, on_done, indirect=not self.direct),
                          payload=payload, timeout=self.timeout, consolidation=ConsolidationMode.NONE)
         except Exception as e:  # session closing, or the key was refused: count it as a failed attempt
-            entry.outcome[attempt] = f"send failed: {e}"
-            ev.put(("done", entry, attempt, w, replies))
+            for entry, attempt in sent:
+                entry.outcome[attempt] = f"send failed: {e}"
+            ev.put(("done", sent, w, replies))
 
-    def _on_reply(self, entry: _Entry, attempt: int, w: WorkerState, reply) -> None:
+    def _on_reply(self, sent: list[tuple[_Entry, int]], w: WorkerState, reply) -> None:
+        """One reply of a get: a result for one of its requests, or an error for one or all of them."""
+        by_id = {entry.rid: (entry, attempt) for entry, attempt in sent}
         if reply.ok is not None:
             try:
                 msg = P.decode(reply.ok.payload.to_bytes(), expect=P.FeasibilityReply)
-                if msg.request_id != entry.rid:
-                    raise P.ProtocolError(f"reply for {msg.request_id!r}, asked {entry.rid!r}")
-            except P.ProtocolError as e:
-                entry.outcome[attempt] = f"bad reply: {e}"
+                entry, attempt = by_id[msg.request_id]
+            except (P.ProtocolError, KeyError, TypeError) as e:
+                for entry, attempt in sent:
+                    entry.outcome.setdefault(attempt, f"bad reply: {e}")
                 return
             w.answered += 1
             entry.outcome[attempt] = "result"
@@ -285,15 +300,20 @@ class Dispatcher:
         try:
             err = P.decode(body, expect=P.ErrorReply)
         except P.ProtocolError:  # not from a worker: Zenoh's own "Timeout"
-            entry.outcome[attempt] = "timeout" if body == b"Timeout" else f"error: {body[:200]!r}"
+            for entry, attempt in sent:
+                entry.outcome.setdefault(attempt, "timeout" if body == b"Timeout" else f"error: {body[:200]!r}")
             return
-        entry.outcome[attempt] = err.code
-        if err.code == "malformed":
-            self.malformed += 1
-            self._complete(entry, FeasibilityResult(False, Reason.INVALID_INPUT, message=f"worker: {err.message}"))
+        try:
+            targets = [by_id[err.request_id]] if err.request_id is not None else sent
+        except (KeyError, TypeError):
+            return  # an id this get did not ask: nothing to apply it to
+        for entry, attempt in targets:
+            entry.outcome[attempt] = err.code
+            if err.code == "malformed":
+                self.malformed += 1
+                self._complete(entry, FeasibilityResult(False, Reason.INVALID_INPUT, message=f"worker: {err.message}"))
 
     def _on_done(self, entry: _Entry, attempt: int, w: WorkerState) -> None:
-        w.outstanding -= 1
         outcome = entry.outcome.get(attempt)
         if outcome == "result" or outcome == "malformed":
             return

@@ -124,7 +124,7 @@ def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1, hu
 
 def _router_process(endpoint: str) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.Popen([sys.executable, "-m", "common.bus", "--endpoint", endpoint], env=env, cwd=ROOT,
+    p = subprocess.Popen([sys.executable, "-m", "deploy.router", "--listen", endpoint], env=env, cwd=ROOT,
                          stdout=subprocess.PIPE, text=True)
     p.stdout.readline()  # "router listening on ..."
     return p
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--via-router", action="store_true",
                     help="dispatch from a client session of the router (two links each way, like deploy.local)")
     ap.add_argument("--router-process", action="store_true",
-                    help="run the router as a subprocess (python -m common.bus); implies --via-router")
+                    help="run the router as a subprocess (python -m deploy.router); implies --via-router")
     args = ap.parse_args(argv)
     make = {"nlp": nlp_requests, "recorded": record_requests,
             "synthetic": lambda n, seed: make_requests(n, seed=seed, scale=args.scale)}[args.source]

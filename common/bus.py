@@ -2,18 +2,24 @@
 closes every entity it declared.
 
 Configs are the JSON5 files of `deploy/` (multicast scouting off, shared memory only for puts), with the
-endpoint and mode overridden per process. Every process is a `client` of one router (STACK.md: since Zenoh 1.9 a
-hub does not relay between peers). Closing matters: a callback subscriber or queryable left declared hangs
+endpoint and mode overridden per process. Every process is a `client` of one router (docs/notes.md: since Zenoh
+1.9 a hub does not relay between peers). Closing matters: a callback subscriber or queryable left declared hangs
 interpreter exit, so declare through `Bus` and use it as a context manager.
 
-    python -m common.bus --endpoint tcp/127.0.0.1:7447      # run a router until SIGINT/SIGTERM
+A client of a secured router (`python -m deploy.router --users FILE [--tls DIR]`, docs/cluster.md) logs in
+with its role's user and password, and trusts the cluster's CA for `tls/` endpoints, from the environment, so
+that no password appears on a command line and every entry point works unchanged:
+
+    HEXAPOD_ZENOH_USER=worker HEXAPOD_ZENOH_PASSWORD_FILE=cluster/worker.password \
+    HEXAPOD_ZENOH_CA=cluster/ca.pem python -m feasibility_workers.worker --endpoint tls/10.0.0.2:7447 ...
+
+With none of them set (loopback runs) nothing changes.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import signal
+import os
 import socket
 import threading
 from pathlib import Path
@@ -24,6 +30,36 @@ import zenoh
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 CLIENT_CONFIG = DEPLOY / "zenoh_client.json5"
 ROUTER_CONFIG = DEPLOY / "zenoh_router.json5"
+
+
+ENV_USER, ENV_PASSWORD, ENV_PASSWORD_FILE, ENV_CA = (
+    "HEXAPOD_ZENOH_USER", "HEXAPOD_ZENOH_PASSWORD", "HEXAPOD_ZENOH_PASSWORD_FILE", "HEXAPOD_ZENOH_CA")
+
+
+def credentials(environ=None) -> dict[str, Any]:
+    """Config overrides for a client of a secured router, from the environment (empty when none is set): the
+    user/password login (`HEXAPOD_ZENOH_USER` with `HEXAPOD_ZENOH_PASSWORD` or `..._PASSWORD_FILE`) and the CA
+    that `tls/` endpoints are checked against (`HEXAPOD_ZENOH_CA`)."""
+    env = os.environ if environ is None else environ
+    out: dict[str, Any] = {}
+    user = env.get(ENV_USER, "")
+    if user:
+        password = env.get(ENV_PASSWORD, "")
+        if not password and env.get(ENV_PASSWORD_FILE):
+            try:
+                with open(env[ENV_PASSWORD_FILE]) as f:
+                    password = f.read().strip()
+            except OSError as e:
+                raise ValueError(f"{ENV_PASSWORD_FILE}: cannot read {env[ENV_PASSWORD_FILE]!r}: {e}") from None
+        if not password:
+            raise ValueError(f"{ENV_USER} is set ({user!r}) but neither {ENV_PASSWORD} nor {ENV_PASSWORD_FILE}")
+        out["transport/auth/usrpwd"] = {"user": user, "password": password}
+    ca = env.get(ENV_CA, "")
+    if ca:
+        if not os.path.isfile(ca):
+            raise ValueError(f"{ENV_CA}: no such file {ca!r}")
+        out["transport/link/tls/root_ca_certificate"] = os.path.abspath(ca)
+    return out
 
 
 def free_endpoint(host: str = "127.0.0.1") -> str:
@@ -45,6 +81,8 @@ def load_config(
     endpoint: replaces "connect/endpoints" (or "listen/endpoints" when listening). mode: "client", "peer" or
     "router". path: the JSON5 file (default: zenoh_router.json5 for a router, zenoh_client.json5 otherwise).
     listen: whether `endpoint` is listened on (default: only for a router). overrides: config key → JSON value.
+    A client or peer also takes its login and CA from the environment (`credentials`); a router is configured
+    by deploy.router.
     """
     if mode not in ("client", "peer", "router"):
         raise ValueError(f"mode must be client, peer or router, not {mode!r}")
@@ -57,6 +95,8 @@ def load_config(
         cfg.insert_json5("listen/endpoints" if listen else "connect/endpoints", json.dumps([endpoint]))
         if listen:
             cfg.insert_json5("connect/endpoints", "[]")
+    if mode != "router":
+        overrides = {**credentials(), **(overrides or {})}
     for key, value in (overrides or {}).items():
         cfg.insert_json5(key, json.dumps(value))
     return cfg
@@ -146,28 +186,19 @@ class Bus:
 
 def open_session(endpoint: str | None = None, mode: str = "client", **kw) -> Bus:
     """Open a session (client of the router at `endpoint` by default). Keyword arguments go to `load_config`."""
-    return Bus(zenoh.open(load_config(endpoint, mode, **kw)))
+    cfg = load_config(endpoint, mode, **kw)
+    try:
+        return Bus(zenoh.open(cfg))
+    except zenoh.ZError as e:
+        if mode == "router":
+            raise ConnectionError(f"cannot start a Zenoh router listening on {endpoint}: {e}") from None
+        login = os.environ.get(ENV_USER)
+        hint = (f"logged in as {login!r}: check its password and the router's users file" if login else
+                f"no login: a secured router needs {ENV_USER} and {ENV_PASSWORD_FILE} (docs/cluster.md)")
+        raise ConnectionError(f"cannot open a Zenoh {mode} session to {endpoint or 'the configured endpoint'} "
+                              f"({hint}; for tls/ endpoints also {ENV_CA}): {e}") from None
 
 
 def router(endpoint: str, **kw) -> Bus:
     """Run a Zenoh router in this process, listening on `endpoint` (e.g. tcp/127.0.0.1:7447). Close it last."""
     return open_session(endpoint, mode="router", **kw)
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m common.bus", description="Run a Zenoh router for a run.")
-    ap.add_argument("--endpoint", default="tcp/127.0.0.1:7447", help="endpoint to listen on")
-    ap.add_argument("--config", default=None, help="JSON5 config (default deploy/zenoh_router.json5)")
-    args = ap.parse_args(argv)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    with router(args.endpoint, path=args.config):
-        print(f"router listening on {args.endpoint}", flush=True)
-        while not stop.wait(0.5):
-            pass
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

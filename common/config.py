@@ -86,7 +86,7 @@ class TFMConfig:
     """The transition feasibility NLP (§3.3)."""
 
     n_intervals: int = 10
-    """Direct-multiple-shooting intervals N (explicit Euler). STACK.md: N = 10 Euler classified 120/120 test
+    """Direct-multiple-shooting intervals N (explicit Euler). docs/notes.md: N = 10 Euler classified 120/120 test
     instances as RK4 did, at a quarter of the cost."""
     max_iter: int = 30
     """Ipopt iteration cap in fast mode; a solve that needs more is classified infeasible."""
@@ -206,7 +206,7 @@ class EnvConfig:
 class PolicyConfig:
     """Policy and value networks of §3.4 / Fig. 2 (`common.policy`). The paper gives the structure (GAT over the
     piles, FC1–FC3, O1 → FC4 → O2, diagonal Gaussian with a standalone σ) but no sizes; the sizes here are chosen
-    for a 2-core CPU learner (STACK.md, "GAT on CPU")."""
+    for a 2-core CPU learner (docs/notes.md, "GAT on CPU")."""
 
     n_local: int = 16
     """Piles per swing leg in the observation's "local_idx"; must equal EnvConfig.n_local (the foothold head
@@ -355,6 +355,11 @@ class BusConfig:
     max_in_flight_per_worker: int = 2
     """Requests one dispatcher keeps outstanding per worker: one being solved plus one waiting in the worker's
     queue, so the worker never idles for a round trip, while a dying worker takes few requests with it."""
+    dispatch_batch: int = 1
+    """Most requests a dispatcher sends to one worker in one get (a `FeasibilityBatch`), from those waiting.
+    1 (training's default): a request never waits for others. Larger values cut the bus's per-query CPU when
+    many requests wait (bench.control_plane measures it), at the price of a batch's requests being solved one
+    after another on one worker."""
     max_attempts: int = 6
     """Failed dispatches of one request (vanished worker, timeout, internal error; "busy" answers do not count)
     before the dispatcher gives up and reports it infeasible (reason time_limit)."""

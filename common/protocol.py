@@ -4,7 +4,8 @@
 Keys live under a run prefix, `hexapod/<run>/...`, so two runs sharing one router never mix:
 
     hexapod/<run>/worker/<wid>            queryable of one feasibility worker (one key per worker: Zenoh does
-                                          not load-balance, the dispatcher picks the worker)
+                                          not load-balance, the dispatcher picks the worker); a get carries a
+                                          `FeasibilityRequest` or a `FeasibilityBatch`
     hexapod/<run>/alive/worker/<wid>      liveliness token of that worker
     hexapod/<run>/weights                 learner → actors, put of `Weights`
     hexapod/<run>/weights/latest          learner's queryable answering the newest `Weights` (late joiners)
@@ -13,6 +14,7 @@ Keys live under a run prefix, `hexapod/<run>/...`, so two runs sharing one route
                                           actor's frames shipped, before each rollout put; role "launcher":
                                           the launcher's restart counts)
     hexapod/<run>/status/<role>/<id>      any role, put of `Status` on state changes
+    hexapod/<run>/control/workers         operator → launcher, put of `Scale` (deploy.scale): pool size
 
 A message on the wire is a msgpack map `{"type": <TYPE>, "v": SCHEMA_VERSION, <fields>...}` (see
 `common.codec`). `decode` checks the size cap of the expected types (`MAX_BYTES`) before unpacking, then that
@@ -32,8 +34,8 @@ from common.codec import ProtocolError, packb, to_numpy, to_torch, unpackb
 from common.transition import FeasibilityResult, Reason, Stage, TransitionRequest
 
 __all__ = [
-    "SCHEMA_VERSION", "ProtocolError", "keys", "FeasibilityRequest", "FeasibilityReply", "ErrorReply", "Weights",
-    "RolloutBatch", "Metrics", "Status", "encode", "decode", "MESSAGE_TYPES",
+    "SCHEMA_VERSION", "ProtocolError", "keys", "FeasibilityRequest", "FeasibilityBatch", "FeasibilityReply", "ErrorReply", "Weights",
+    "RolloutBatch", "Metrics", "Status", "Scale", "encode", "decode", "MESSAGE_TYPES",
 ]
 
 SCHEMA_VERSION = 3
@@ -105,6 +107,11 @@ class keys:
     def status(run: str, role: str = "*", id: str = "*") -> str:
         return f"{keys.prefix(run)}/status/{_name_or_glob('role', role)}/{_name_or_glob('id', id)}"
 
+    @staticmethod
+    def control_workers(run: str) -> str:
+        """Where an operator asks the run's launcher for another pool size (`Scale`)."""
+        return f"{keys.prefix(run)}/control/workers"
+
 
 # ----- field checkers: value → None, or raise ProtocolError(field-relative message) --------------------------------
 Check = Callable[[Any], None]
@@ -172,6 +179,16 @@ def _dict_of(check: Check, nonempty: bool = False) -> Check:
         for k, v in x.items():
             isinstance(k, str) or _fail(f"expected str keys, got {type(k).__name__}")
             _at(k, check, v)
+
+    return c
+
+
+def _list_of(check: Check, n_min: int, n_max: int) -> Check:
+    def c(x):
+        isinstance(x, list) or _fail(f"expected list, got {type(x).__name__}")
+        n_min <= len(x) <= n_max or _fail(f"expected {n_min} to {n_max} items, got {len(x)}")
+        for i, v in enumerate(x):
+            _at(f"[{i}]", check, v)
 
     return c
 
@@ -248,6 +265,28 @@ class FeasibilityRequest:
 
     def transition_request(self) -> TransitionRequest:
         return TransitionRequest.from_dict(self.transition)
+
+
+@dataclass
+class FeasibilityBatch:
+    """Actor → worker: several `FeasibilityRequest`s in one `get` (a dispatcher with `batch` > 1), so the bus
+    pays its per-query cost once for all of them. The worker answers each on the same query with its own reply
+    (a `FeasibilityReply`, or an `ErrorReply` carrying its id); an `ErrorReply` without an id ("busy",
+    "malformed") answers the whole batch."""
+
+    TYPE = "feas_batch"
+    MAX_REQUESTS = 64
+    SPEC = {"requests": _list_of(_record(FeasibilityRequest.SPEC), 1, MAX_REQUESTS)}
+
+    requests: list
+    """The fields of each `FeasibilityRequest` (maps); `items()` gives the messages."""
+
+    @classmethod
+    def of(cls, messages: list[FeasibilityRequest]) -> "FeasibilityBatch":
+        return cls([{f.name: getattr(m, f.name) for f in fields(m)} for m in messages])
+
+    def items(self) -> list[FeasibilityRequest]:
+        return [FeasibilityRequest(**d) for d in self.requests]
 
 
 @dataclass
@@ -374,14 +413,28 @@ class Status:
     detail: dict = field(default_factory=dict)
 
 
+@dataclass
+class Scale:
+    """Operator → `keys.control_workers(run)`: the launcher (deploy.local) runs this many workers from now on."""
+
+    TYPE = "scale"
+    SPEC = {"workers": _nonneg_int, "sender": _str, "time": _float}
+
+    workers: int
+    sender: str
+    """Who asked (user@host), for the launcher's log."""
+    time: float
+
+
 MESSAGE_TYPES = {
-    c.TYPE: c for c in (FeasibilityRequest, FeasibilityReply, ErrorReply, Weights, RolloutBatch, Metrics, Status)
+    c.TYPE: c for c in (FeasibilityRequest, FeasibilityBatch, FeasibilityReply, ErrorReply, Weights, RolloutBatch,
+                        Metrics, Status, Scale)
 }
 """Wire type name → message class."""
 
 _KiB, _MiB = 1 << 10, 1 << 20
-MAX_BYTES = {"feas_req": 16 * _KiB, "feas_rep": 16 * _KiB, "error": 16 * _KiB, "weights": 64 * _MiB,
-             "rollout": 32 * _MiB, "metrics": 64 * _KiB, "status": 64 * _KiB}
+MAX_BYTES = {"feas_req": 16 * _KiB, "feas_batch": 64 * 16 * _KiB, "feas_rep": 16 * _KiB, "error": 16 * _KiB, "weights": 64 * _MiB,
+             "rollout": 32 * _MiB, "metrics": 64 * _KiB, "status": 64 * _KiB, "scale": 4 * _KiB}
 """Largest encoded size of each message type, checked before a payload is unpacked. Measured: a request or
 reply ~0.6 kB, the default policy's weights 0.77 MB, a 64-frame rollout segment of a 1200-pile field well under
 1 MB, metrics ~1 kB; the caps leave room for larger policies and segments."""

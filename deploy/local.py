@@ -133,10 +133,14 @@ def make_children(a: argparse.Namespace, endpoint: str) -> list[Child]:
                "--max-episode-steps", str(a.max_episode_steps), "--frames-ahead", str(frames_ahead(a)), *cert, *over]
         cmd += [] if a.actor_certificate else ["--no-actor-certificate"]
         out.append(Child(f"actor a{i}", "actor", cmd, os.path.join(logs, f"actor_a{i}.log")))
-    for i in range(a.workers if a.feasibility == "tfm" else 0):
-        cmd = ["feasibility_workers.worker", *common, "--id", f"w{i}", *cert]
-        out.append(Child(f"worker w{i}", "worker", cmd, os.path.join(logs, f"worker_w{i}.log")))
+    out += [worker_child(a, endpoint, i) for i in range(a.workers if a.feasibility == "tfm" else 0)]
     return out
+
+
+def worker_child(a: argparse.Namespace, endpoint: str, i: int) -> Child:
+    cmd = ["feasibility_workers.worker", "--endpoint", endpoint, "--run", a.run, "--id", f"w{i}"]
+    cmd += [] if a.certificate else ["--no-certificate"]
+    return Child(f"worker w{i}", "worker", cmd, os.path.join(a.logdir, a.name, "logs", f"worker_w{i}.log"))
 
 
 class Monitor:
@@ -155,9 +159,12 @@ class Monitor:
         self.learners: dict[float, dict] = {}  # learner incarnation → its latest metrics
         self.steps_at_start: float | None = None
         self.refused = Refusals("local")
+        self.scale: P.Scale | None = None
+        """The latest pool size asked on the control key, until `supervise` applies it."""
         put = lambda s: self.events.put(s.payload.to_bytes())  # noqa: E731
         bus.subscriber(P.keys.metrics(run), Callback(put))
         bus.subscriber(P.keys.status(run), Callback(put))
+        bus.subscriber(P.keys.control_workers(run), Callback(put))
 
     def drain(self) -> None:
         while True:
@@ -166,12 +173,14 @@ class Monitor:
             except queue.Empty:
                 return
             try:
-                self._handle(P.decode(raw, expect=(P.Metrics, P.Status)))
+                self._handle(P.decode(raw, expect=(P.Metrics, P.Status, P.Scale)))
             except Exception as e:  # ProtocolError, or values of the wrong kind
                 self.refused.add("metrics", e)
 
     def _handle(self, m) -> None:
-        if isinstance(m, P.Status):
+        if isinstance(m, P.Scale):
+            self.scale = m
+        elif isinstance(m, P.Status):
             if m.role == "learner":
                 self.learner_state = m.state
                 self.learner.update(m.detail)
@@ -208,9 +217,8 @@ def progress_line(a, mon: Monitor, children: list[Child]) -> str:
     steps = int(number(m, "env_steps"))
     rate = number(m, "train_steps_s") or number(m, "env_steps_s")
     eta = (a.total_steps - steps) / rate if rate else float("inf")
-    workers = [c for c in children if c.role == "worker"]
-    pool = (f"workers {sum(c.alive for c in workers)}/{len(workers)} busy {mon.worker_busy():.2f}" if workers
-            else "kinematic (no workers)")
+    pool = (f"workers {sum(c.alive for c in children if c.role == 'worker')} busy {mon.worker_busy():.2f}"
+            if a.feasibility == "tfm" else "kinematic (no workers)")
     return (f"[local] upd {int(number(m, 'updates')):4d} | steps {steps}/{a.total_steps} | "
             f"env {number(m, 'env_steps_s'):.0f}/s train {number(m, 'train_steps_s'):.0f}/s | "
             f"succ {number(m, 'success_rate', nan):.2f} rew {number(m, 'episode_reward', nan):.1f} "
@@ -262,12 +270,47 @@ def supervise(a, children: list[Child], mon: Monitor, sig: _Signals, window: dic
         if time.monotonic() - shown.get("restarts_put", 0.0) > 3.0 and any(sup.restarts_by_role().values()):
             shown["restarts_put"] = time.monotonic()  # again now and then: a restarted learner missed them
             _put_restarts(hub, a.run, sup)
+        _rescale(a, mon, children, sup)
         if not sup.pending("learner"):
             return 1, f"learner given up after {sup.restarts()[learner.name]} restarts", sup
         for role in ("actor", "worker"):
             if any(c.role == role for c in children) and not sup.pending(role):
                 return 1, f"no {role} left", sup
     return 0, "interrupted", sup
+
+
+MAX_WORKERS = 64
+"""Most workers one deploy.local may run (a larger pool spans hosts: docs/cluster.md)."""
+
+
+def _rescale(a, mon: Monitor, children: list[Child], sup: Supervisor) -> None:
+    """Apply the pool size asked on the control key: start workers w<next>, or SIGTERM the newest ones (they
+    withdraw their token, finish what they hold, exit 0)."""
+    ask, mon.scale = mon.scale, None
+    if ask is None:
+        return
+    active = sup.active("worker")
+    if a.feasibility != "tfm" or not 1 <= ask.workers <= MAX_WORKERS:
+        print(f"[local] refused {ask.sender}'s request for {ask.workers} workers: a {a.feasibility} run takes "
+              + (f"1 to {MAX_WORKERS}" if a.feasibility == "tfm" else "none"), flush=True)
+        return
+    print(f"[local] {ask.sender} asks for {ask.workers} workers (now {len(active)})", flush=True)
+    n = max((int(c.name.rsplit("w", 1)[1]) for c in children if c.role == "worker"), default=-1) + 1
+    for i in range(n, n + ask.workers - len(active)):
+        c = worker_child(a, a.endpoint, i)
+        try:
+            c.start()
+        except OSError as e:
+            print(f"[local] could not start {c.name}: {e}", flush=True)
+            continue
+        children.append(c)
+        sup.add(c)
+        print(f"[local] started {c.name} (pid {c.pid})", flush=True)
+    for c in active[ask.workers:][::-1]:
+        sup.retire(c)
+        if c.alive:
+            c.popen.send_signal(signal.SIGTERM)
+        print(f"[local] stopping {c.name} (scaled down)", flush=True)
 
 
 def _put_restarts(hub, run: str, sup: Supervisor) -> None:
@@ -300,7 +343,7 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     run_dir = os.path.join(a.logdir, a.name)
     os.makedirs(run_dir, exist_ok=True)
-    endpoint = a.endpoint or free_endpoint()
+    endpoint = a.endpoint = a.endpoint or free_endpoint()
     sig = _Signals()
     t_start, window = time.monotonic(), {}
     with router(endpoint) as hub:

@@ -42,6 +42,8 @@ class _Slot:
     restarts: deque = field(default_factory=deque)  # monotonic times of restarts inside the window
     due: float | None = None  # when the pending restart happens
     given_up: bool = False
+    retired: bool = False
+    """Stopped on purpose (the pool was scaled down): never restarted, its exit is not a death."""
     total: int = 0
 
 
@@ -59,7 +61,7 @@ class Supervisor:
         now, events = self.clock(), []
         for s in self.slots:
             c = s.child
-            if s.given_up or c.popen is None:
+            if s.given_up or s.retired or c.popen is None:
                 continue
             if s.due is None and c.returncode is not None and not self.expected_exit(c):
                 c.sample_cpu()
@@ -84,9 +86,23 @@ class Supervisor:
                     events.append((c, f"could not restart: {e}"))
         return events
 
+    def add(self, child: Child) -> None:
+        """Watch one more (started) child, e.g. a worker added at run time."""
+        self.slots.append(_Slot(child))
+
+    def retire(self, child: Child) -> None:
+        """The caller stops `child` on purpose: from now on it is neither restarted nor reported dead."""
+        for s in self.slots:
+            if s.child is child:
+                s.retired, s.due = True, None
+
+    def active(self, role: str) -> list[Child]:
+        """Children of `role` that are neither retired nor given up, in the order they were added."""
+        return [s.child for s in self.slots if s.child.role == role and not (s.retired or s.given_up)]
+
     def pending(self, role: str) -> bool:
         """Some slot of `role` is alive or waiting for its restart."""
-        return any(s.child.role == role and not s.given_up and (s.child.alive or s.due is not None)
+        return any(s.child.role == role and not s.given_up and not s.retired and (s.child.alive or s.due is not None)
                    for s in self.slots)
 
     def given_up(self) -> list[str]:

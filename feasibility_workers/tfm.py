@@ -221,7 +221,7 @@ class TFM:
           the NLP's g within check_tol of lbg/ubg and the bounds lbz/ubz within check_tol (the same rows and
           bounds Ipopt is given), OR
       (b) Ipopt's return_status is exactly "Solve_Succeeded" (not "Solved_To_Acceptable_Level": `stats["success"]`
-          is also true for that exit, which STACK.md found wrong in tests), AND
+          is also true for that exit, which were wrong in tests: docs/notes.md), AND
       (c) an independent numpy re-evaluation of every constraint at the returned point (`constraint_violation`:
           dynamics defects, stance boxes at every node, f_z ≥ 0, friction cones) shows a maximum violation
           ≤ tfm_cfg.check_tol in scaled units.
@@ -264,7 +264,7 @@ class TFM:
 
     # ----- construction -------------------------------------------------------------------------------------
     def _build(self):
-        """The parametric NLP, as SX with expand=True (STACK.md: 2–3× faster than MX)."""
+        """The parametric NLP, as SX with expand=True (docs/notes.md: 2–3× faster than MX)."""
         cfg, L, n = self.robot.cfg, self.layout, self.cfg.n_intervals
         z = ca.SX.sym("z", L.nz)
         p = ca.SX.sym("p", L.np)

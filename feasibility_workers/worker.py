@@ -4,13 +4,16 @@
 
 The worker declares a queryable on `keys.worker(run, id)` and a liveliness token on
 `keys.worker_liveliness(run, id)`, then serves queries one by one on its main thread (the NLP is CPU-bound; a
-second query waits in the worker's queue). Every query gets exactly one reply: a `FeasibilityReply`, or a
+second query waits in the worker's queue). Every request gets exactly one reply: a `FeasibilityReply`, or a
 `query.reply_err` with an `ErrorReply` ("malformed" for a payload that is not a valid `FeasibilityRequest` or is
-over its size cap, "busy" when the queue is full or the worker is stopping, "internal" if the TFM raised).
+over its size cap, "busy" when the queue is full or the worker is stopping, "internal" if the TFM raised). A
+`FeasibilityBatch` query gets one reply per request, each sent when solved; "malformed" or "busy" for the whole
+batch is one `ErrorReply` without a request id.
 "malformed" and "busy" are answered on Zenoh's thread at once (size cap, then decode: microseconds), never behind
 a solve. A bad request never kills the worker. About once a second it puts `Metrics` (requests served, busy
-fraction, solve-time p50/p95, errors, refused queries) on `keys.metrics(run, "worker", id)`. SIGTERM/SIGINT: finish the current solve, answer the queued queries
-"busy", close every entity, exit 0.
+fraction, solve-time p50/p95, errors, refused queries) on `keys.metrics(run, "worker", id)`.
+SIGTERM/SIGINT: leave the pool (token first), answer new queries "busy", solve every query already held, close
+every entity, exit 0. A worker started during a run joins the pool as soon as its token is seen.
 
 `Worker` also runs in-process (`Worker(bus, run, wid).start()` serves on a thread) for tests and serial runs.
 """
@@ -40,6 +43,10 @@ from common.config import BusConfig, TFMConfig  # noqa: E402
 from common.guard import Refusals  # noqa: E402
 
 
+LEAVE_GRACE_S = 0.3
+"""Seconds between withdrawing the token and undeclaring the queryable of a leaving worker."""
+
+
 def limit_threads() -> None:
     """One compute thread per process: BLAS variables (effective if set before numpy loads) and torch."""
     one_thread()
@@ -62,7 +69,8 @@ class Worker:
     """Serves `FeasibilityRequest`s on `keys.worker(run, wid)` with one TFM.
 
     bus: an open `Bus` (not closed by the worker). tfm: an object with `.check(TransitionRequest)`; default
-    `TFM()` built here once. queue_size: queries held (solving + waiting) before answering "busy".
+    `TFM()` built here once. queue_size: requests held (solving + waiting) before answering "busy" (an idle worker
+    takes a batch of any size).
     """
 
     def __init__(self, bus: Bus, run: str, wid: str, tfm=None, queue_size: int | None = None,
@@ -81,7 +89,8 @@ class Worker:
         self._stop = threading.Event()
         self._accepting = False
         self._gate = threading.Lock()
-        self._solving = 0
+        self._held = 0
+        """Requests accepted and not answered yet (waiting or being solved)."""
         self._entities: list = []
         self._thread: threading.Thread | None = None
         self.served = 0
@@ -93,11 +102,13 @@ class Worker:
         self._last_metrics = time.monotonic()
 
     # ----- pure request handling (no bus) ------------------------------------------------------------------------
-    def read(self, payload: bytes) -> tuple[P.FeasibilityRequest | None, bytes]:
-        """(request, b"") for a valid `FeasibilityRequest` payload, else (None, ErrorReply bytes "malformed").
-        Cheap (size cap, then decode): the Zenoh thread runs it, so a bad query is answered at once."""
+    def read(self, payload: bytes) -> tuple[list[P.FeasibilityRequest] | None, bytes]:
+        """([request], b"") for a valid `FeasibilityRequest` payload, (its requests, b"") for a valid
+        `FeasibilityBatch`, else (None, ErrorReply bytes "malformed"). Cheap (size cap, then decode): the Zenoh
+        thread runs it, so a bad query is answered at once."""
         try:
-            return P.decode(payload, expect=P.FeasibilityRequest), b""
+            msg = P.decode(payload, expect=(P.FeasibilityRequest, P.FeasibilityBatch))
+            return (msg.items() if isinstance(msg, P.FeasibilityBatch) else [msg]), b""
         except P.ProtocolError as e:
             self.refused.add("worker", e)
             return None, self._error(_peek_request_id(payload), "malformed", str(e))
@@ -118,30 +129,37 @@ class Worker:
     def _on_query(self, query: zenoh.Query) -> None:
         """Zenoh thread: answer a malformed query "malformed" and a full queue "busy" at once; else enqueue."""
         try:
-            msg, err = self.read(query.payload.to_bytes() if query.payload is not None else b"")
+            msgs, err = self.read(query.payload.to_bytes() if query.payload is not None else b"")
         except Exception as e:  # nothing a peer sends may escape into Zenoh's thread
             self.refused.add("worker", e)
-            msg, err = None, self._error(None, "malformed", f"{type(e).__name__}: {e}")
-        if msg is None:
-            self._reply(query, False, err)
+            msgs, err = None, self._error(None, "malformed", f"{type(e).__name__}: {e}")
+        if msgs is None:
+            self._answer(query, False, err, last=True)
             return
-        with self._gate:  # no query may slip into the queue after _shutdown drained it
-            accept = self._accepting and self._queue.qsize() + self._solving < self.queue_size
+        with self._gate:  # no query may slip into the queue after _shutdown drained it; an idle worker takes
+            accept = self._accepting and (self._held == 0 or self._held + len(msgs) <= self.queue_size)  # any batch
             if accept:
-                self._queue.put((query, msg))
+                self._held += len(msgs)
+                self._queue.put((query, msgs))
         if not accept:
-            self.rejected_busy += 1
-            self._reply(query, False, self._error(msg.request_id, "busy", f"worker {self.wid} is full or stopping"))
+            self.rejected_busy += len(msgs)
+            rid = msgs[0].request_id if len(msgs) == 1 else None  # no id: the whole batch
+            self._answer(query, False, self._error(rid, "busy", f"worker {self.wid} is full or stopping"), last=True)
 
-    def _reply(self, query: zenoh.Query, ok: bool, body: bytes) -> None:
+    def _answer(self, query: zenoh.Query, ok: bool, body: bytes, last: bool) -> None:
+        """One reply; `last` also finalizes the query (the caller's get ends once every reply is in)."""
         try:
-            with query:
-                if ok:
-                    query.reply(self.key, body)
-                else:
-                    query.reply_err(body)
+            if ok:
+                query.reply(self.key, body)
+            else:
+                query.reply_err(body)
         except Exception as e:  # the caller gave up (timeout) or the session is closing
             print(f"worker {self.wid}: reply failed: {e}", file=sys.stderr)
+        if last:
+            try:
+                query.drop()
+            except Exception:
+                pass
 
     def declare(self) -> "Worker":
         """Declare the queryable, then the liveliness token (so a visible worker can always be queried)."""
@@ -162,20 +180,23 @@ class Worker:
                 self.publish_metrics()
         self._shutdown()
 
-    def _serve_one(self, query: zenoh.Query, msg: P.FeasibilityRequest) -> None:
-        t0 = time.perf_counter()
-        self._solving = 1
-        ok, body = self.solve(msg)
-        self._reply(query, ok, body)
-        self._solving = 0
-        dt = time.perf_counter() - t0
-        self.served += 1
-        self._win.served += 1
-        self._win.busy += dt
-        self._win.solve_times.append(dt)
-        if not ok:
-            self.errors += 1
-            self._win.errors += 1
+    def _serve_one(self, query: zenoh.Query, msgs: list[P.FeasibilityRequest]) -> None:
+        """Solve the requests of one query in order, replying to each as soon as it is solved."""
+        for i, msg in enumerate(msgs):
+            t0 = time.perf_counter()
+            ok, body = self.solve(msg)
+            self._answer(query, ok, body, last=i == len(msgs) - 1)
+            with self._gate:
+                self._held -= 1
+            dt = time.perf_counter() - t0
+            self.served += 1
+            self._win.served += 1
+            self._win.busy += dt
+            self._win.solve_times.append(dt)
+            if not ok:
+                self.errors += 1
+                self._win.errors += 1
+
 
     def metrics(self) -> dict:
         """What is put on the bus: totals (served, errors, rejected_busy, refused_worker) and, over the window since the last put,
@@ -189,7 +210,7 @@ class Worker:
             "window": now - w.t0, "window_served": w.served, "window_errors": w.errors,
             "busy_fraction": min(1.0, w.busy / max(now - w.t0, 1e-9)),
             "solve_p50": float(np.percentile(st, 50)), "solve_p95": float(np.percentile(st, 95)),
-            "queue": self._queue.qsize(),
+            "queue": self._held,
         }
 
     def publish_metrics(self) -> None:
@@ -209,22 +230,28 @@ class Worker:
             pass
 
     def _shutdown(self) -> None:
-        """Leave the pool first (token, queryable), then answer every queued query "busy"."""
+        """Leave the pool without losing a request: withdraw the token first (dispatchers stop choosing this
+        worker), answer new queries "busy" (they are re-sent elsewhere), solve every query already held, then
+        undeclare the queryable."""
         with self._gate:
             self._accepting = False
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except Exception:
-                pass
+        queryable, token = (self._entities + [None, None])[:2]
+        _undeclare(token)
+        left = time.monotonic()
+        self._finish_held()
+        # Dispatchers see the token go within milliseconds; until then a query still comes and is answered
+        # "busy" (re-sent at once). Undeclared earlier, the queryable would leave such a get with no reply.
+        time.sleep(max(0.0, LEAVE_GRACE_S - (time.monotonic() - left)))
+        _undeclare(queryable)
         self._entities.clear()
+        self._status("stopped")
+
+    def _finish_held(self) -> None:
         while True:
             try:
-                q, msg = self._queue.get_nowait()
+                self._serve_one(*self._queue.get_nowait())
             except queue.Empty:
-                break
-            self._reply(q, False, self._error(msg.request_id, "busy", f"worker {self.wid} is stopping"))
-        self._status("stopped")
+                return
 
     # ----- in-process use -------------------------------------------------------------------------------------
     def start(self) -> "Worker":
@@ -250,6 +277,14 @@ class Worker:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _undeclare(entity) -> None:
+    try:
+        if entity is not None:
+            entity.undeclare()
+    except Exception:  # already gone with the session
+        pass
 
 
 def _peek_request_id(payload: bytes):

@@ -118,6 +118,53 @@ def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     assert state["counters"]["updates"] == 4 and state["extra"]["counters"]["env_steps"] == 256
 
 
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT},
+                          capture_output=True, text=True, timeout=120)
+
+
+def _status(endpoint: str) -> dict:
+    r = _cli("deploy.status", "--endpoint", endpoint, "--run", "run", "--once", "--json", "--gather", "2")
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def test_pool_is_resized_at_run_time_and_deploy_status_shows_it(tmp_path):
+    """deploy.scale adds workers to a running deploy.local (they get requests) and removes them (each exits 0
+    after what it holds, nothing dies or restarts); deploy.status reads the live run."""
+    run = Launcher(tmp_path, "--workers", "1", "--total-steps", "1000000", "--no-actor-certificate")
+    try:
+        endpoint = run.wait_for(r"router on (\S+), run", 60).group(1)
+        run.wait_for(r"\[local\] upd\s+(\d+)", 240, at_least=1)
+        assert _cli("deploy.scale", "--endpoint", endpoint, "--run", "run", "--workers", "3").returncode == 0
+        run.wait_for(r"started worker w2 \(pid", 60)
+        deadline, st, learner = time.monotonic() + 120, {}, {}
+        while time.monotonic() < deadline:
+            st = _status(endpoint)
+            w, learner = st["workers"], st["learner"] if st["learner"]["alive"] else learner
+            if learner and all(w.get(i, {}).get("alive") and (w[i].get("served") or 0) > 0 for i in ("w0", "w1", "w2")):
+                break
+        assert st["totals"]["workers_alive"] == 3, st
+        assert learner.get("updates", 0) >= 1 and st["actors"]["a0"]["alive"], st
+        assert _cli("deploy.scale", "--endpoint", endpoint, "--run", "run", "--workers", "1").returncode == 0
+        for wid in ("w1", "w2"):
+            run.wait_for(rf"stopping worker {wid} \(scaled down\)", 30)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and _status(endpoint)["totals"]["workers_alive"] != 1:
+            pass
+        logs = {wid: (run.logs / f"worker_{wid}.log").read_text() for wid in ("w1", "w2")}
+        assert all("stopped after" in text for text in logs.values()), logs
+        run.proc.send_signal(signal.SIGINT)
+        assert run.wait(300) == 0, run.output
+    finally:
+        run.kill()
+    assert not re.search(r"died|restarted", run.output.split("\n== ")[0]), run.output
+    summary = json.loads((tmp_path / "run" / "local_summary.json").read_text())
+    assert {n: c["exit_code"] for n, c in summary["children"].items() if c["role"] == "worker"} == \
+        {"worker w0": 0, "worker w1": 0, "worker w2": 0}, summary["children"]
+    assert summary["restarts"].get("worker", 0) == 0
+
+
 WORKER_KILL_PERIOD = 5.0
 """Seconds between two worker kills of the chaos test (w0 and w1 in turn)."""
 

@@ -129,8 +129,8 @@ def test_malformed_request_gets_error_reply_and_worker_keeps_serving(bus, run_na
 
 
 def test_sigterm_shuts_down_cleanly(bus, run_name, worker_procs, requests, expected):
-    """SIGTERM mid-stream: the worker finishes its solve, answers its queue "busy", leaves and exits 0; the
-    dispatcher re-sends those requests to the other worker."""
+    """SIGTERM mid-stream: the worker withdraws its token, solves what it holds, exits 0; what reaches it after
+    the token is gone is answered "busy" and re-sent to the other worker. Nothing is lost or answered twice."""
     w0, w1 = worker_procs("w0"), worker_procs("w1")
     n = 80
     with Dispatcher(bus, run_name) as d:
@@ -155,6 +155,59 @@ def test_sigterm_shuts_down_cleanly(bus, run_name, worker_procs, requests, expec
         assert d.live_workers() == []
     _check_all_once(results, expected, n)
     assert st["duplicates"] == 0 and st["gave_up"] == 0 and st["timeouts"] == 0
+    assert st["vanished"] == 0, "w0 answered what it held before its queryable went"
+
+
+def test_batched_requests_are_answered_once_even_when_a_worker_leaves(bus, run_name, worker_procs, requests,
+                                                                     expected):
+    """dispatch_batch 4: gets carry FeasibilityBatch messages; every request gets its own verdict once, also
+    across a SIGTERM'd worker (its held batches are solved, what reaches it later is re-sent)."""
+    w0, _ = worker_procs("w0"), worker_procs("w1")
+    n = 160
+    with Dispatcher(bus, run_name, batch=4) as d:
+        assert d.wait_for_workers(2, timeout=60)
+        for i, r in enumerate(requests[:n]):
+            d.submit(i, r)
+        assert d.in_flight <= 2 * d.max_in_flight and d.pending == n  # 4 requests per get, not 1
+        results = []
+        while len(results) < 20:
+            results += d.poll(0.01)
+        w0.send_signal(signal.SIGTERM)
+        results += d.wait_all(timeout=120)
+        st = d.stats()
+    assert w0.wait(15) == 0
+    _check_all_once(results, expected, n)
+    assert st["duplicates"] == 0 and st["gave_up"] == 0 and st["malformed"] == 0
+    assert st["workers"]["w0"]["answered"] >= 4 and st["workers"]["w1"]["answered"] >= 4, st
+
+
+def test_a_worker_started_mid_run_joins_the_pool(bus, run_name, worker_procs, requests, expected):
+    """Elastic pool: a worker started while requests stream in gets requests within seconds of its token."""
+    worker_procs("w0")
+    with Dispatcher(bus, run_name) as d:
+        assert d.wait_for_workers(1, timeout=60)
+        results, n, joined_at = [], 0, None
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            while d.stats()["pending"] < 8:  # a steady stream, as actors make
+                d.submit(n, requests[n % len(requests)])
+                n += 1
+            results += d.poll(0.01)
+            if n == 40:
+                worker_procs("w1")
+            if joined_at is None and "w1" in d.live_workers():
+                joined_at = time.monotonic()
+            if joined_at is not None and d.stats()["workers"]["w1"]["answered"] >= 20:
+                break
+        results += d.wait_all(timeout=60)
+        st = d.stats()
+    assert joined_at is not None, "w1's token never appeared"
+    assert st["workers"]["w1"]["answered"] >= 20, st
+    assert time.monotonic() - joined_at < 30
+    ids = sorted(rid for rid, _ in results)
+    assert ids == list(range(n)), "every request answered exactly once"
+    for rid, res in results:
+        assert res.reason == expected[rid % len(requests)].reason, rid
 
 
 class _SlowTFM:

@@ -38,3 +38,17 @@ def test_an_expected_exit_is_not_a_death(tmp_path):
     sup = Supervisor([c], RestartPolicy(backoff_s=0.0), expected_exit=lambda ch: ch.returncode == 0)
     c.popen.wait()
     assert sup.poll() == [] and sup.restarts() == {"learner": 0} and not sup.pending("learner")
+
+
+def test_a_retired_child_is_neither_restarted_nor_dead_and_added_ones_are_watched(tmp_path):
+    """Scaling the pool: a child stopped on purpose stays stopped; one added at run time is supervised."""
+    old = Child("w0", "worker", ["json.tool", "--bad-flag"], str(tmp_path / "w0.log")).start()
+    sup = Supervisor([old], RestartPolicy(backoff_s=0.0))
+    sup.retire(old)
+    old.popen.wait()
+    assert sup.poll() == [] and sup.restarts() == {"w0": 0} and sup.active("worker") == []
+    new = Child("w1", "worker", ["json.tool", "--bad-flag"], str(tmp_path / "w1.log")).start()
+    sup.add(new)
+    assert sup.active("worker") == [new]
+    assert _until(sup, lambda ev: "restarted" in ev)[:2] == ["died", "restarted"]
+    assert sup.restarts() == {"w0": 0, "w1": 1}
