@@ -18,7 +18,6 @@ one router can front; the last line is JSON.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -29,8 +28,10 @@ import time
 
 from bench.requests import make_requests
 from common.bus import free_endpoint, open_session
+from common.config import BusConfig
 from common.transition import FeasibilityResult, Reason, Stage
 from deploy.procs import cpu_seconds
+from deploy.cli import parser
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -47,14 +48,15 @@ class SleepTFM:
         return FeasibilityResult(True, Reason.OK, self.solve_s, 0, "sleep", Stage.NLP)
 
 
-def serve_sim(endpoint: str, run: str, ids: list[str], solve_s: float) -> int:
+def serve_sim(endpoint: str, run: str, ids: list[str], solve_s: float, queue: int) -> int:
     """A simulated worker host: one session, one `Worker` per id, until SIGTERM."""
     from feasibility_workers.worker import Worker
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with open_session(endpoint) as bus:
-        workers = [Worker(bus, run, wid, tfm=SleepTFM(solve_s), metrics_period=5.0).start() for wid in ids]
+        workers = [Worker(bus, run, wid, tfm=SleepTFM(solve_s), metrics_period=5.0, queue_size=queue).start()
+                   for wid in ids]
         print("ready", flush=True)
         stop.wait()
         for w in workers:
@@ -70,11 +72,11 @@ def _spawn(*args: str) -> subprocess.Popen:
 def measure(endpoint: str, router_pid: int, workers: int, hosts: int, solve_s: float, seconds: float,
             depth: int, batch: int, run: str) -> dict:
     from actors.dispatcher import Dispatcher
-    from common.config import BusConfig
 
     ids = [f"s{i}" for i in range(workers)]
-    procs = [_spawn("-m", "bench.control_plane", "--serve-sim", endpoint, run, ",".join(ids[h::hosts]), str(solve_s))
-             for h in range(min(hosts, workers))]
+    queue = max(BusConfig().worker_queue, depth * batch)  # what a worker queue must hold for this dispatch
+    procs = [_spawn("-m", "bench.control_plane", "--serve-sim", endpoint, run, ",".join(ids[h::hosts]), str(solve_s),
+                    str(queue)) for h in range(min(hosts, workers))]
     for p in procs:
         p.stdout.readline()  # "ready"
     requests = make_requests(256, seed=3, scale=0.02)
@@ -115,10 +117,9 @@ def measure(endpoint: str, router_pid: int, workers: int, hosts: int, solve_s: f
 
 def main(argv: list[str] | None = None) -> int:
     if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--serve-sim":
-        _, endpoint, run, ids, solve_s = sys.argv[1:6]
-        return serve_sim(endpoint, run, ids.split(","), float(solve_s))
-    ap = argparse.ArgumentParser(prog="python -m bench.control_plane", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+        _, endpoint, run, ids, solve_s, queue = sys.argv[1:7]
+        return serve_sim(endpoint, run, ids.split(","), float(solve_s), int(queue))
+    ap = parser("python -m bench.control_plane", __doc__)
     ap.add_argument("--workers", type=int, nargs="+", default=[64], help="simulated workers (default 64)")
     ap.add_argument("--solve-ms", type=float, nargs="+", default=[5.0], help="sleep per solve (default 5 ms)")
     ap.add_argument("--hosts", type=int, default=4, help="processes the workers are spread over (default 4)")

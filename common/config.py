@@ -359,7 +359,8 @@ class BusConfig:
     """Most requests a dispatcher sends to one worker in one get (a `FeasibilityBatch`), from those waiting.
     1 (training's default): a request never waits for others. Larger values cut the bus's per-query CPU when
     many requests wait (bench.control_plane measures it), at the price of a batch's requests being solved one
-    after another on one worker."""
+    after another on one worker. Workers answer "busy" past `worker_queue` requests held, so keep
+    max_in_flight_per_worker × dispatch_batch within it (the worker's `--queue`)."""
     max_attempts: int = 6
     """Failed dispatches of one request (vanished worker, timeout, internal error; "busy" answers do not count)
     before the dispatcher gives up and reports it infeasible (reason time_limit)."""

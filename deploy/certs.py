@@ -15,7 +15,6 @@ what `deploy.router` and the clients read either way. Needs the `openssl` comman
 
 from __future__ import annotations
 
-import argparse
 import ipaddress
 import os
 import secrets
@@ -23,6 +22,7 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+from deploy.cli import parser
 
 ROLES = ("learner", "actor", "worker", "monitor", "router")
 ROUTER_CN = "hexapod router"
@@ -79,8 +79,7 @@ def make(out: str | Path, hosts: list[str], days: int = 365) -> dict[str, Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m deploy.certs", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    ap = parser("python -m deploy.certs", __doc__)
     ap.add_argument("--out", required=True, help="directory to write (created)")
     ap.add_argument("--hosts", required=True, help="comma-separated names/addresses the routers are reached at")
     ap.add_argument("--days", type=int, default=365, help="validity of the certificates (default %(default)s)")

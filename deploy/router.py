@@ -14,7 +14,6 @@ DIR/ca.pem; with `--users`, peers are connected over tls/. SIGINT/SIGTERM stop i
 
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import threading
@@ -23,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from common.bus import DEPLOY, ROUTER_CONFIG, open_session
+from deploy.cli import parser
 
 SECURE_CONFIG = DEPLOY / "zenoh_router_secure.json5"
 ROUTER_USER = "router"
@@ -91,8 +91,7 @@ def start(cfg: RouterConfig):
 
 def main(argv: list[str] | None = None) -> int:
     d = RouterConfig()
-    ap = argparse.ArgumentParser(prog="python -m deploy.router", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    ap = parser("python -m deploy.router", __doc__)
     ap.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                     help=f"endpoint to listen on, repeatable (default {d.listen[0]})")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="peer router, repeatable")

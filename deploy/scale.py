@@ -10,7 +10,6 @@ its endpoint and run name when it starts.
 
 from __future__ import annotations
 
-import argparse
 import getpass
 import socket
 import time
@@ -18,12 +17,12 @@ import time
 from common import protocol as P
 from common.bus import open_session
 from common.config import BusConfig
+from deploy.cli import parser
 
 
 def main(argv: list[str] | None = None) -> int:
     d = BusConfig()
-    ap = argparse.ArgumentParser(prog="python -m deploy.scale", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    ap = parser("python -m deploy.scale", __doc__)
     ap.add_argument("--endpoint", default=d.endpoint, help="the run's router (default %(default)s)")
     ap.add_argument("--run", required=True, help="run name (deploy.local prints it)")
     ap.add_argument("--workers", type=int, required=True, help="pool size wanted")

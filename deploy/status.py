@@ -12,7 +12,6 @@ host; against a secured router, log in as "monitor" (docs/cluster.md).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import queue
@@ -24,6 +23,7 @@ from common.bus import open_session
 from common.config import BusConfig
 from common.guard import Refusals, number
 from deploy.progress import fmt_eta
+from deploy.cli import parser
 
 
 class StatusView:
@@ -155,8 +155,7 @@ def watch(endpoint: str, run: str, gather_s: float, period_s: float, once: bool,
 
 def main(argv: list[str] | None = None) -> int:
     d = BusConfig()
-    ap = argparse.ArgumentParser(prog="python -m deploy.status", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    ap = parser("python -m deploy.status", __doc__)
     ap.add_argument("--endpoint", default=d.endpoint, help="any router of the run (default %(default)s)")
     ap.add_argument("--run", required=True, help="run name (deploy.local prints it)")
     ap.add_argument("--once", action="store_true", help="print one snapshot and exit")
