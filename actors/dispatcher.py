@@ -85,7 +85,7 @@ class _Entry:
 class Dispatcher:
     """Least-outstanding dispatch of feasibility requests over the workers of `run`.
 
-    bus: an open `Bus` (the dispatcher closes only what it declared). max_in_flight: outstanding requests per
+    bus: an open `Bus` (the dispatcher closes only what it declared). max_in_flight: outstanding gets per
     worker; timeout: seconds per get; max_attempts: failed dispatches before giving up (all default to `cfg`).
     busy_backoff: seconds a worker that answered "busy" gets no new request. direct: run reply callbacks on
     Zenoh's thread (see the module docstring). batch: most requests sent to one worker in one get (a
