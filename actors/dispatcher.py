@@ -35,7 +35,6 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable
 
 from zenoh import ConsolidationMode, SampleKind
 from zenoh.handlers import Callback
@@ -44,9 +43,6 @@ from common import protocol as P
 from common.bus import Bus
 from common.config import BusConfig
 from common.transition import FeasibilityResult, Reason, TransitionRequest
-
-ResultCallback = Callable[[object, FeasibilityResult], None]
-
 
 @dataclass
 class WorkerState:
@@ -70,7 +66,6 @@ class WorkerState:
 class _Entry:
     rid: object
     request: TransitionRequest
-    callback: ResultCallback | None
     t_submit: float
     attempt: int = -1
     """Number of the latest dispatch (0 for the first)."""
@@ -118,20 +113,20 @@ class Dispatcher:
             self._set_alive(P.keys.worker_id(key), True)
 
     # ----- public API ---------------------------------------------------------------------------------------------
-    def submit(self, request_id, request: TransitionRequest, callback: ResultCallback | None = None) -> None:
-        """Queue one request. Its result comes back once: from `poll()`, or as `callback(request_id, result)`
-        called inside `poll()`. request_id (int or str) must not be in flight already."""
+    def submit(self, request_id, request: TransitionRequest) -> None:
+        """Queue one request; its result comes back once, from `poll()`. request_id (int or str) must not be in
+        flight already."""
         with self._lock:
             if request_id in self._entries:
                 raise ValueError(f"request id {request_id!r} is already in flight")
-            self._entries[request_id] = _Entry(request_id, request, callback, time.monotonic())
+            self._entries[request_id] = _Entry(request_id, request, time.monotonic())
             self._waiting.append(request_id)
             self.submitted += 1
             self._pump()
 
     def poll(self, timeout: float = 0.0) -> list[tuple[object, FeasibilityResult]]:
-        """Process replies and dispatch; return the (request_id, result) pairs completed since the last call
-        (those without a callback). Blocks up to `timeout` s until at least one completes."""
+        """Process replies and dispatch; return the (request_id, result) pairs completed since the last call.
+        Blocks up to `timeout` s until at least one completes."""
         deadline = time.monotonic() + timeout
         with self._lock:
             while True:
@@ -345,7 +340,4 @@ class Dispatcher:
         entry.done = True
         del self._entries[entry.rid]
         self.delivered += 1
-        if entry.callback is not None:
-            entry.callback(entry.rid, result)
-        else:
-            self._completed.append((entry.rid, result))
+        self._completed.append((entry.rid, result))

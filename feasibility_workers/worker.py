@@ -47,13 +47,6 @@ LEAVE_GRACE_S = 0.3
 """Seconds between withdrawing the token and undeclaring the queryable of a leaving worker."""
 
 
-def limit_threads() -> None:
-    """One compute thread per process: BLAS variables (effective if set before numpy loads) and torch."""
-    one_thread()
-    if "torch" in sys.modules:  # the worker never needs torch; do not pay its import just to configure it
-        sys.modules["torch"].set_num_threads(1)
-
-
 class _Window:
     """Counters of one metrics period."""
 
@@ -315,7 +308,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     P.keys.worker(args.run, args.id)  # validate names before building anything
 
-    limit_threads()
     from feasibility_workers.tfm import TFM
 
     tfm = TFM(tfm_cfg=TFMConfig(certificate=args.certificate), mode=args.mode)
