@@ -26,11 +26,14 @@ BOUNDARY = "boundary"
 REASON_CODES: tuple[str, ...] = ("ok", BOUNDARY) + tuple(r.value for r in Reason if r is not Reason.OK)
 """Integer code of every step outcome, as written in the observation's "reason" entry."""
 SELECTOR_MAPPINGS = ("reachable", "all")
+SELECTOR_RANKINGS = ("intended", "reached")
 MAX_RESETS = 1000
 STANCE_BISECTIONS = 7
 """Resolution of the stance projection: 1/128 of the move (0.3 mm of a 40 mm step)."""
 SLIDE_FACE = 0.05
 """A stance box face counts as met by the shortened move when the foot is within this (box units) of it."""
+STALL_MOVE = 1e-3
+"""An accepted step whose CoM moved less than this (m) is a stall (EnvConfig.count_stalls)."""
 CANDIDATE_POOL = 32
 """Box-metric candidates are ranked among this many horizontally nearest piles (a box half-length, 91 mm, holds
 ~10 piles of a 600-pile field in each direction along it; 32 reach ~150 mm)."""
@@ -61,7 +64,7 @@ class State:
     feet: np.ndarray  # (6, 3) last foothold of every leg; the stance tripod's rows are the contacts p^c
     tripod: int  # c: 0 → legs 1, 3, 5 in stance
     step: int = 0
-    rejections: int = 0  # proposals rejected since the last accepted one
+    rejections: int = 0  # steps since the body last moved: rejected ones (and stalls, EnvConfig.count_stalls)
 
     @property
     def stance_legs(self) -> np.ndarray:
@@ -105,6 +108,8 @@ class PileMDP:
             raise ValueError(f"candidate_metric must be 'box' or 'euclidean', got {self.cfg.candidate_metric!r}")
         if self.cfg.selector_mapping not in SELECTOR_MAPPINGS:
             raise ValueError(f"selector_mapping must be one of {SELECTOR_MAPPINGS}, got {self.cfg.selector_mapping!r}")
+        if self.cfg.selector_ranking not in SELECTOR_RANKINGS:
+            raise ValueError(f"selector_ranking must be one of {SELECTOR_RANKINGS}, got {self.cfg.selector_ranking!r}")
         self.robot = robot or Hexapod(self.cfg.robot)
         c = self.cfg
         self.scale = np.array([c.max_dcom_xy, c.max_dcom_xy, c.max_dcom_z, c.max_datt, c.max_datt])
@@ -186,9 +191,8 @@ class PileMDP:
         a = np.clip(np.asarray(action, dtype=float).reshape(-1), -1.0, 1.0)
         if a.shape != (8,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be 8 finite values, got {action!r}")
-        d = a[:5] * self.scale
-        if self.cfg.stance_projection:
-            d = self._stance_move(state, d)
+        intended = a[:5] * self.scale
+        d = self._stance_move(state, intended) if self.cfg.stance_projection else intended
         terrain, swing = state.episode.terrain, state.swing_legs
         com, euler = state.com + d[:3], state.euler + np.array([d[3], d[4], 0.0])
         if not terrain.contains(com):
@@ -200,6 +204,9 @@ class PileMDP:
             if repaired is not None:
                 com, euler = state.com + repaired[:3], state.euler + np.array([repaired[3], repaired[4], 0.0])
                 cands, inside = self._candidates_inside(terrain, swing, com, euler)
+        moved = com - state.com
+        if self.cfg.selector_ranking == "intended" and np.linalg.norm(moved - intended[:3]) >= STALL_MOVE:
+            cands, inside = self._candidates_intended(terrain, swing, com, euler, state, intended)
         picks = np.empty(3, dtype=np.int64)
         mapping = self.cfg.selector_mapping
         for j, cand in enumerate(cands):
@@ -220,6 +227,20 @@ class PileMDP:
         cands = self.candidates(terrain, legs, com, euler, n_p)
         u = self.robot.box_coords(np.repeat(legs, n_p), terrain.piles[cands.ravel()], com, euler)
         return cands, np.all(np.abs(u) <= 1.0, axis=1).reshape(cands.shape)
+
+    def _candidates_intended(self, terrain: Terrain, legs, com, euler, state: State, intended: np.ndarray):
+        """EnvConfig.selector_ranking "intended": the n_p candidates, ranked first by whether they lie inside the
+        leg's box at the pose reached (com, euler), then by the box metric at the pose the action asked for
+        (state moved by `intended`), among the 3 n_p box-nearest piles at the pose reached."""
+        n_p = self.cfg.n_candidates
+        pool = self.candidates(terrain, legs, com, euler, 3 * n_p)
+        n = pool.shape[1]  # fewer on a field of fewer piles
+        rows, flat = np.arange(len(legs))[:, None], terrain.piles[pool.ravel()]
+        inside = np.all(np.abs(self.robot.box_coords(np.repeat(legs, n), flat, com, euler)) <= 1.0, axis=1)
+        com_i, euler_i = state.com + intended[:3], state.euler + np.array([intended[3], intended[4], 0.0])
+        there = np.abs(self.robot.box_coords(np.repeat(legs, n), flat, com_i, euler_i)).max(axis=1)
+        order = np.lexsort((there.reshape(pool.shape), ~inside.reshape(pool.shape)), axis=1)[:, :n_p]
+        return pool[rows, order], inside.reshape(pool.shape)[rows, order]
 
     def _stance_fraction(self, state: State, d: np.ndarray, base: np.ndarray | None = None) -> float:
         """The largest t in [0, 1] (bisection, 1/2^STANCE_BISECTIONS) with the stance feet inside their boxes
@@ -308,7 +329,9 @@ class PileMDP:
         if accepted:
             feet = state.feet.copy()
             feet[state.swing_legs] = proposal.request.swing_feet
-            nxt = State(state.episode, proposal.com, proposal.euler, feet, 1 - state.tripod, state.step + 1)
+            stalled = c.count_stalls and np.linalg.norm(proposal.com - state.com) < STALL_MOVE
+            nxt = State(state.episode, proposal.com, proposal.euler, feet, 1 - state.tripod, state.step + 1,
+                        state.rejections + 1 if stalled else 0)
         else:
             nxt = replace(state, step=state.step + 1, rejections=state.rejections + 1)
         success = self.reached(nxt)

@@ -165,6 +165,20 @@ class EnvConfig:
     """How a selector k of eq. (3) maps onto the n_p candidates. "reachable": onto those of them inside the swing
     leg's box at the proposed pose when there are any (else onto all n_p), so no value of k picks a pile the leg
     cannot reach while one it can is among the candidates; "all": the literal ⌊n_p (k+1)/2⌋-th of all n_p."""
+    selector_ranking: str = "intended"
+    """Not in the paper (issue 16). Which pose ranks the candidates of eq. (3) when the projections above changed
+    the body move. "intended": those inside the swing leg's box at the pose reached first, then nearest to the
+    box centre at the pose the action asked for, so the swing feet land towards where the body could not go and
+    the next stance lets it; "reached": all by the pose reached (eqs. 3 and 7 read literally). The shipped E2
+    policy at Np 400 stood still in 16 of 17 failed episodes (validation seed 2, 40 episodes): both tripods'
+    stance boxes blocked the move it asked for, and the rank-0 piles at the unmoved pose were the ones the feet
+    already stood on. The two rankings agree whenever the move is not changed."""
+    count_stalls: bool = True
+    """Not in the paper (issue 16). An accepted step that moves the CoM less than 1 mm (actors.mdp.STALL_MOVE)
+    counts like a rejection in the observation's "rejections" entry, so a deterministic policy stepping in place
+    sees a changing input and can try something else. False: only rejections count. With "intended" ranking it
+    took the shipped E2 policy at Np 400 from 57.5 % to 80 % success (validation seed 2, 40 episodes; 62.5 %
+    with the ranking alone, 65 % with this alone)."""
     n_local: int = 16
     """Piles around each swing leg's current box centre given to the policy's foothold head, ranked like the
     candidates (`candidate_metric`)."""

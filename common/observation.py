@@ -35,13 +35,14 @@ PROPRIO_LAYOUT: tuple[tuple[str, int], ...] = (
     ("tripod", 1),  # c of §3.2 (0: legs 1, 3, 5 in stance)
     ("edge_dist", 4),  # CoM distance to the x_min, x_max, y_min, y_max field edges / (field side / 2)
     ("time", 1),  # step / max_steps
-    ("rejections", 1),  # consecutive rejections just before this step / REJECTIONS_SCALE, at most REJECTIONS_CAP
+    ("rejections", 1),  # steps since the body last moved (rejected, or stalled: EnvConfig.count_stalls) / REJECTIONS_SCALE, at most REJECTIONS_CAP
 )
 REJECTIONS_SCALE = 10
 REJECTIONS_CAP = 3.0
-"""Not in the paper's state. A rejected step leaves the robot where it was, so without this entry the observation
-repeats and a deterministic (mean-action) policy repeats the rejected action forever; with it the policy can try
-something else, as the sampled policy does during training (a different input for each of the first 30 retries)."""
+"""Not in the paper's state. A rejected step leaves the robot where it was (and a stalled one, whose move the
+stance boxes cut to nothing, steps in place), so without this entry the observation repeats and a deterministic
+(mean-action) policy repeats the action forever; with it the policy can try something else, as the sampled
+policy does during training (a different input for each of the first 30 retries)."""
 PROPRIO_DIM = sum(n for _, n in PROPRIO_LAYOUT)
 
 ACTION_DIM = 8

@@ -6,7 +6,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from actors.env import PileEnv, make_env
-from actors.mdp import BOUNDARY, REASON_CODES, STANCE_BISECTIONS, PileMDP, State
+from actors.mdp import BOUNDARY, REASON_CODES, STALL_MOVE, STANCE_BISECTIONS, PileMDP, State
 from common.config import EnvConfig
 from common.robot import TRIPODS
 from common.terrain import Terrain
@@ -316,3 +316,60 @@ def test_rejections_enter_the_observation_and_reset_on_acceptance(mdp):
     assert s.rejections == 2 and mdp.observe(s)["proprio"][i] == pytest.approx(0.2)
     s = mdp.commit(s, mdp.propose(s, np.array([0.2, 0, 0, 0, 0, -1, -1, -1])), ok()).state
     assert s.rejections == 0 and mdp.observe(s)["proprio"][i] == 0.0
+
+
+def stalled_state(mdp):
+    """A stance foot pushed to its box's face (as above), on a field with one more pile per swing leg, as far
+    ahead of its box centre as the leg's foot is behind it (a little farther), and a row of piles far away (so
+    that the observation has its n_local); and a further push (a = +y, rank 0)."""
+    push = np.array([0.0, 1.0, 0.0, 0.0, 0.0, -1, -1, -1])
+    s = hand_state(mdp)
+    s = mdp.commit(s, mdp.propose(s, push), ok()).state
+    swing = TRIPODS[s.tripod]  # after the swap back below, these legs swing
+    intended = s.com + push[:3] * [CFG.max_dcom_xy, CFG.max_dcom_xy, CFG.max_dcom_z]
+    here = mdp.robot.box_center_world(swing, s.com, s.euler)
+    extra = here + 1.05 * (here - s.feet[swing])  # a little farther from the centre than the foot, ahead of it
+    extra[:, 2] = 0.0
+    far = np.stack([np.linspace(0.05, 1.15, 16), np.full(16, 0.05), np.zeros(16)], axis=1)  # n_local piles
+    terrain = Terrain("E1", 0, np.vstack([s.episode.terrain.piles, far, extra]), (0.0, 1.2, 0.0, 1.2))
+    ep = mdp._episode(terrain, 1, s.episode.target, s.episode.start)
+    return State(ep, s.com, s.euler, s.feet, tripod=1 - s.tripod), push, intended
+
+
+@pytest.mark.parametrize("ranking", ["intended", "reached"])
+def test_a_move_the_stance_boxes_block_lands_the_swing_feet_towards_it(ranking):
+    """The body cannot move as asked (the stance boxes cut the move to nothing). "intended" ranks the piles
+    inside each swing box by the box at the pose asked for, so rank 0 is the new pile towards the move;
+    "reached" keeps the pile the foot already stands on (the step in place a deterministic policy repeats)."""
+    mdp = PileMDP(EnvConfig(reach_projection=False, selector_ranking=ranking))
+    s, push, intended = stalled_state(mdp)
+    p = mdp.propose(s, push)
+    assert np.linalg.norm(p.com - s.com) < 1e-3
+    terrain, swing = s.episode.terrain, s.swing_legs
+    picked = terrain.piles[p.swing_piles]
+    assert np.abs(mdp.robot.box_coords(swing, picked, p.com, p.euler)).max() <= 1.0  # reachable where it is
+    new = np.arange(terrain.n - 3, terrain.n)  # the added piles, in the order of `swing`
+    inside_new = np.all(np.abs(mdp.robot.box_coords(swing, terrain.piles[new], p.com, p.euler)) <= 1.0, axis=1)
+    assert inside_new.any()
+    if ranking == "intended":
+        np.testing.assert_array_equal(p.swing_piles[inside_new], new[inside_new])
+    else:
+        np.testing.assert_allclose(picked, s.feet[swing])
+
+
+@pytest.mark.parametrize("count_stalls", [True, False])
+def test_a_step_in_place_counts_like_a_rejection(count_stalls):
+    """An accepted step that leaves the CoM where it was raises the observation's "rejections" entry (with
+    count_stalls), so the next observation differs; a step that moves resets it."""
+    from common.observation import PROPRIO_LAYOUT
+
+    i = [n for n, k in PROPRIO_LAYOUT for _ in range(k)].index("rejections")
+    mdp = PileMDP(EnvConfig(reach_projection=False, count_stalls=count_stalls))
+    s, push, _ = stalled_state(mdp)
+    step = mdp.commit(s, mdp.propose(s, push), ok())
+    assert step.accepted
+    assert step.state.rejections == int(count_stalls)
+    assert mdp.observe(step.state)["proprio"][i] == pytest.approx(0.1 * count_stalls)
+    back = np.array([0.0, -1.0, 0.0, 0.0, 0.0, -1, -1, -1])
+    moved = mdp.commit(step.state, mdp.propose(step.state, back), ok())
+    assert np.linalg.norm(moved.state.com - step.state.com) > STALL_MOVE and moved.state.rejections == 0

@@ -18,23 +18,28 @@ def farthest_candidate(obs, state):
     return np.concatenate([to / np.linalg.norm(to), [0.0, 0.0, 0.0], np.ones(3)])
 
 
-@pytest.mark.parametrize("literal", [True, False])
-def test_a_policy_repeating_an_unreachable_foothold_no_longer_stalls(literal):
+@pytest.mark.parametrize("mdp_kind", ["literal", "reached", "default"])
+def test_a_policy_repeating_an_unreachable_foothold_no_longer_stalls(mdp_kind):
     """Literal reading (reach_projection off, selector over all n_p): the endpoint check rejects the same
-    proposal until the cap and the taxonomy says "stuck". Default: the selector lands inside the box, a move
-    that leaves a leg without a pile is repaired, and the episodes walk."""
-    over = dict(reach_projection=False, selector_mapping="all") if literal else {}
+    proposal until the cap and the taxonomy says "stuck". Otherwise the selector lands inside the box and a move
+    that leaves a leg without a pile is repaired, so the episodes walk; with candidates ranked at the reached
+    pose (selector_ranking "reached") this policy also reaches targets. The default ranks them by the pose asked
+    for when the move was changed, which makes k = +1 the pile farthest from the way it wants to go: it walks
+    but need not arrive."""
+    over = {"literal": dict(reach_projection=False, selector_mapping="all"),
+            "reached": dict(selector_ranking="reached"), "default": {}}[mdp_kind]
     cfg = EnvConfig(kind="E1", n_piles=600, feasibility="kinematic", max_steps=60, **over)
     mdp, check = PileMDP(cfg), make_checker(cfg)
     rows = [ev.episode_metrics(record_episode(mdp, mdp.reset(ev.episode_seed(9, i)), farthest_candidate, check))
             for i in range(4)]
-    if literal:
+    if mdp_kind == "literal":
         assert [r["outcome"] for r in rows] == ["stuck"] * 4
         assert sum(r["repaired"] for r in rows) == 0
         assert {r["stuck_reason"] for r in rows} == {"swing_unreachable"}
-    else:
-        assert all(r["outcome"] in ("success", "wandering") for r in rows), rows
-        assert all(r["accepted"] >= 0.9 * r["steps"] for r in rows), [(r["accepted"], r["steps"]) for r in rows]
+        return
+    assert all(r["outcome"] in ("success", "wandering") for r in rows), rows
+    assert all(r["accepted"] >= 0.9 * r["steps"] for r in rows), [(r["accepted"], r["steps"]) for r in rows]
+    if mdp_kind == "reached":
         assert any(r["success"] for r in rows)
 
 
