@@ -16,29 +16,9 @@ when its verdict comes back. Back ends:
 - `LocalFeasibility(check)`: decides in process (`TFM.kinematic_check` for "kinematic"; `TFM.check` for a
   serial "tfm" actor in tests and debugging).
 
-Rollout layout (one `RolloutBatch` per env per `--segment` consecutive frames; see `pack_segment`):
-
-- fields (once per distinct episode of the segment): "piles" (F, P, 3) float32, "pile_mask" (F, P) bool,
-  "knn" (F, P, 5) int16, "field_id" (F, 1) int64; `field_index` (T,) maps each frame to its field.
-- frames (T, ...): "local_idx" (3, L) int16, "local_rel" (3, L, 3) float32, "proprio" float32, "action" (8,)
-  float32, "action_log_prob" () float32, and the *next* observation and outcome sent explicitly (simplest and
-  safe: no reconstruction across episode or segment boundaries): "next.local_idx", "next.local_rel",
-  "next.proprio", "next.reward" (1,) float32, "next.done" / "next.terminated" / "next.truncated" (1,) bool,
-  "next.accepted" (1,) bool, "next.reason" (1,) int8 (index into REASON_CODES), "next.success" (1,) bool,
-  "next.start_dist" (1,) float32 (m), "next.episode_reward" (1,) float32 (running return, as TorchRL's
-  RewardSum), "next.step_count" (1,) int16 (steps so far, as StepCounter), "next.stage" (1,) int8 (the TFM
-  stage that decided, index into common.transition.STAGE_CODES), "next.check_s" (1,) float32 (its check time,
-  s). The field of ("next", ...) is the
-  frame's own field (a done step's next observation is the final one of its episode).
-- policy_version (T,): learner version of the weights each frame was acted with. info: "incarnation" (random per
-  actor process: the learner deduplicates by (actor, incarnation, seq)), "learner" (the incarnation of the
-  learner whose weights acted every frame of it: weights from a new learner discard unfinished segments),
-  "env", "kind", "feasibility". `check_segment` is what the learner checks before training on one.
-
+Rollouts: one `RolloutBatch` per env per `--segment` consecutive frames, in the layout of `common.rollout`.
 Before each segment put, a `Metrics` of role "ledger" (incarnation, frames shipped so far including it, env
 steps) goes out, so the frames the actors claim bound what any learner trained on, even after a kill -9.
-
-`unpack_segments` turns a list of same-length segments into the learner's [B, T] TensorDict.
 """
 
 from __future__ import annotations
@@ -51,7 +31,6 @@ one_thread()  # before numpy is imported: one core per actor process
 
 import argparse  # noqa: E402
 import functools  # noqa: E402
-import signal  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
@@ -61,25 +40,13 @@ from dataclasses import dataclass, field  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from actors.mdp import REASON_CODES, PileMDP, State  # noqa: E402
+from actors.mdp import PileMDP, State  # noqa: E402
 from common import protocol as P  # noqa: E402
-from common.guard import Refusals  # noqa: E402
 from common.config import BusConfig, EnvConfig, PolicyConfig, TFMConfig, env_piles, piles_arg, piles_text  # noqa: E402
-from common.observation import ACTION_DIM  # noqa: E402
-from common.transition import STAGE_CODES, FeasibilityResult, stage_and_time  # noqa: E402
-
-FIELD_KEYS = ("piles", "pile_mask", "knn", "field_id")
-"""Per-episode observation entries: sent once per segment and episode in `RolloutBatch.fields`."""
-STEP_OBS = ("local_idx", "local_rel", "proprio")
-"""Per-step observation entries: sent per frame, at t and (as "next.<key>") at t+1."""
-OUTCOME = {  # name → (dtype on the wire, dtype on the learner)
-    "reward": (np.float32, torch.float32), "done": (np.bool_, torch.bool), "terminated": (np.bool_, torch.bool),
-    "truncated": (np.bool_, torch.bool), "accepted": (np.bool_, torch.bool), "reason": (np.int8, torch.int64),
-    "success": (np.bool_, torch.bool), "start_dist": (np.float32, torch.float32),
-    "episode_reward": (np.float32, torch.float32), "step_count": (np.int16, torch.int64),
-    "stage": (np.int8, torch.int64), "check_s": (np.float32, torch.float32),
-}
-"""("next", name) entries of every frame, each of shape (1,)."""
+from common.guard import Refusals  # noqa: E402
+from common.lifecycle import StopFlag  # noqa: E402
+from common.rollout import pack_segment, step_outcome  # noqa: E402
+from common.transition import FeasibilityResult  # noqa: E402
 
 
 # ----- feasibility back ends ------------------------------------------------------------------------------------
@@ -148,108 +115,6 @@ class PoolFeasibility:
         st = self.dispatcher.stats()
         st.pop("workers", None)
         return {**st, "local_rejects": self._local.submitted, "remote": self.remote}
-
-
-# ----- segments on the wire -------------------------------------------------------------------------------------
-def pack_segment(actor_id: str, seq: int, frames: list[dict], info: dict) -> P.RolloutBatch:
-    """One `RolloutBatch` from an env's consecutive frames (dicts made by `Actor._frame`)."""
-    episodes, index = {}, []
-    for f in frames:
-        index.append(episodes.setdefault(f["episode"].field_id, (len(episodes), f["episode"]))[0])
-    eps = [ep for _, ep in episodes.values()]
-    fields = {
-        "piles": np.stack([ep.piles_obs for ep in eps]),
-        "pile_mask": np.stack([ep.pile_mask for ep in eps]),
-        "knn": np.stack([ep.knn for ep in eps]).astype(np.int16),
-        "field_id": np.array([[ep.field_id] for ep in eps], dtype=np.int64),
-    }
-    out = {}
-    for k in STEP_OBS:
-        dt = np.int16 if k == "local_idx" else np.float32
-        out[k] = np.stack([f["obs"][k] for f in frames]).astype(dt)
-        out[f"next.{k}"] = np.stack([f["next"][k] for f in frames]).astype(dt)
-    out["action"] = np.stack([f["action"] for f in frames]).astype(np.float32)
-    out["action_log_prob"] = np.array([f["log_prob"] for f in frames], dtype=np.float32)
-    for k, (dt, _) in OUTCOME.items():
-        out[f"next.{k}"] = np.array([[f[k]] for f in frames], dtype=dt)
-    return P.RolloutBatch(actor_id, seq, np.array([f["version"] for f in frames], dtype=np.int64), out, fields,
-                          np.array(index, dtype=np.int32), info)
-
-
-def unpack_segments(msgs: list[P.RolloutBatch]):
-    """[B, T] TensorDict in TorchRL collector layout (see learner.ppo) from B segments of equal length T.
-
-    Field entries are gathered once from the concatenated fields and shared by the root and ("next", ...).
-    "knn" is int32 (the learner's own working dtype); "policy_version" (B, T) is kept at the root for lag stats."""
-    from tensordict import TensorDict
-
-    T = len(msgs[0].policy_version)
-    if any(len(m.policy_version) != T for m in msgs):
-        raise ValueError("segments of one batch must have the same length")
-    offsets = np.cumsum([0] + [len(m.fields["field_id"]) for m in msgs[:-1]])
-    idx = torch.from_numpy(np.stack([m.field_index.astype(np.int64) + o for m, o in zip(msgs, offsets)]))
-    shared = {}
-    for k in FIELD_KEYS:
-        cat = torch.from_numpy(np.concatenate([m.fields[k] for m in msgs]))
-        shared[k] = (cat.to(torch.int32) if k == "knn" else cat)[idx]
-
-    def frames(name, dtype=None):
-        t = torch.from_numpy(np.stack([m.frames[name] for m in msgs]))
-        return t if dtype is None else t.to(dtype)
-
-    root = {**shared, "action": frames("action"), "action_log_prob": frames("action_log_prob"),
-            "policy_version": torch.from_numpy(np.stack([m.policy_version for m in msgs]).astype(np.int64))}
-    nxt = dict(shared)
-    for k in STEP_OBS:
-        dt = torch.int64 if k == "local_idx" else None
-        root[k], nxt[k] = frames(k, dt), frames(f"next.{k}", dt)
-    for k, (_, dt) in OUTCOME.items():
-        nxt[k] = frames(f"next.{k}", dt)
-    B = len(msgs)
-    return TensorDict({**root, "next": TensorDict(nxt, batch_size=[B, T])}, batch_size=[B, T])
-
-
-def segment_layout(env_cfg: EnvConfig) -> dict:
-    """{"frames" | "fields": {name: (shape after the leading dim, dtype)}} of this env config's segments, taken
-    from a real one-frame segment (so it can never disagree with `pack_segment`), and "max_piles"."""
-    mdp = PileMDP(env_cfg)
-    state = mdp.reset(0)
-    obs = mdp.observe(state)
-    frame = {"episode": state.episode, "obs": obs, "next": obs, "action": np.zeros(ACTION_DIM), "log_prob": 0.0,
-             "version": 0, "done": False, "terminated": False, "truncated": False, "accepted": True, "reason": 0,
-             "success": False, "start_dist": 0.0, "reward": 0.0, "episode_reward": 0.0, "step_count": 0,
-             "stage": 0, "check_s": 0.0}
-    seg = pack_segment("layout", 0, [frame], {})
-    sig = lambda d: {k: (v.shape[1:], v.dtype) for k, v in d.items()}  # noqa: E731
-    return {"frames": sig(seg.frames), "fields": sig(seg.fields), "max_piles": env_cfg.max_piles}
-
-
-_INDEX_RANGES = {"local_idx": "piles", "next.local_idx": "piles", "knn": "piles",
-                 "next.reason": len(REASON_CODES), "next.stage": len(STAGE_CODES)}
-
-
-def check_segment(msg: P.RolloutBatch, layout: dict) -> None:
-    """Raise ProtocolError unless a decoded `RolloutBatch` can be trained on: exactly the layout's entries with
-    its shapes and dtypes, finite floats, actions inside [-1, 1] (the tanh's image), indices in range. The schema
-    check of `common.protocol` knows only the message's outer shape; this is what keeps a hostile or corrupted
-    segment out of a PPO update."""
-    for part in ("frames", "fields"):
-        got, want = getattr(msg, part), layout[part]
-        if set(got) != set(want):
-            raise P.ProtocolError(f"{part}: entries {sorted(got)}, expected {sorted(want)}")
-        for k, (shape, dtype) in want.items():
-            v = got[k]
-            if v.shape[1:] != shape or v.dtype != dtype:
-                raise P.ProtocolError(f"{part}.{k}: {v.dtype}{v.shape[1:]} per row, expected {dtype}{shape}")
-            if v.dtype.kind == "f" and not np.isfinite(v).all():
-                raise P.ProtocolError(f"{part}.{k}: not finite")
-            hi = _INDEX_RANGES.get(k)
-            if hi is not None:
-                hi = layout["max_piles"] if hi == "piles" else hi
-                if v.size and (v.min() < 0 or v.max() >= hi):
-                    raise P.ProtocolError(f"{part}.{k}: indices outside [0, {hi})")
-    if msg.frames["action"].size and np.abs(msg.frames["action"]).max() > 1.0:
-        raise P.ProtocolError("frames.action: outside [-1, 1]")
 
 
 # ----- the actor ----------------------------------------------------------------------------------------------------
@@ -371,17 +236,14 @@ class Actor:
         step = self.mdp.commit(env.state, proposal, result)
         nobs = self.mdp.observe(step.state)
         env.ep_reward += step.reward
-        done = step.terminated or step.truncated
-        stage, check_s = stage_and_time(result)
+        outcome = step_outcome(step, result, env.state.episode.start_target_dist)
+        done = outcome["done"]
         if learner != self.learner:  # acted for a learner that has been replaced since
             self.discarded += 1
         else:
             env.frames.append({
                 "episode": env.state.episode, "obs": env.obs, "next": nobs, "action": action, "log_prob": log_prob,
-                "version": version, "reward": step.reward, "done": done, "terminated": step.terminated,
-                "truncated": step.truncated, "accepted": step.accepted, "reason": REASON_CODES.index(step.reason),
-                "success": step.success, "start_dist": env.state.episode.start_target_dist,
-                "episode_reward": env.ep_reward, "step_count": step.state.step, "stage": stage, "check_s": check_s,
+                "version": version, **outcome, "episode_reward": env.ep_reward, "step_count": step.state.step,
             })  # fmt: skip
         self.steps += 1
         if done:
@@ -505,24 +367,10 @@ LATEST_PERIOD = 2.0
 (`WeightsFollower.latest`)."""
 
 
-def _stop_event() -> threading.Event:
-    """Set by SIGTERM / SIGINT, or when the launcher named in HEXAPOD_PARENT_PID is gone (checked by callers)."""
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    return stop
-
-
-def parent_gone() -> bool:
-    """True when this process was started by a launcher (HEXAPOD_PARENT_PID) that no longer is its parent."""
-    pid = os.environ.get("HEXAPOD_PARENT_PID")
-    return bool(pid) and os.getppid() != int(pid)
-
-
 def main(argv=None) -> int:
     a = parse_args(argv)
     torch.set_num_threads(1)
-    stop = _stop_event()
+    stop = StopFlag()
     from common.bus import open_session
     from common.policy import make_actor
     from common.config import parse_overrides
@@ -535,7 +383,7 @@ def main(argv=None) -> int:
     tfm = TFM(env_cfg.robot, env_cfg.tfm)
     with open_session(a.endpoint, path=a.config) as bus:
         weights = WeightsFollower(bus, a.run)
-        first = weights.first(stop)
+        first = weights.first(stop.event)
         if first is None:
             return 0
         pub = bus.publisher(P.keys.rollouts(a.run, a.id))  # congestion control BLOCK: experience is never dropped
@@ -555,7 +403,7 @@ def main(argv=None) -> int:
         print(f"[actor {a.id}] {a.envs} envs on {a.env}/{piles_text(a.piles)}, {a.feasibility}; weights v{actor.version}",
               flush=True)
         rates, t_metrics, t_asked = _Rates(), time.monotonic(), time.monotonic()
-        while not stop.is_set() and not parent_gone():
+        while not stop:
             w = weights.newest()  # loaded between inference batches
             if not actor.throttled:
                 t_asked = time.monotonic()

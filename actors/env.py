@@ -1,9 +1,10 @@
 """`PileEnv`: the pile MDP (actors/mdp.py) as a TorchRL environment, with an in-process feasibility checker.
 
 The observation follows common/observation.py. Besides it every step writes, for metrics:
-"accepted" (bool), "reason" (int, index into actors.mdp.REASON_CODES), "success" (bool), "start_dist"
-(start–target distance, m; AES = steps / start_dist in mm), "stage" (int, the TFM stage that decided, index into
-common.transition.STAGE_CODES) and "check_s" (the check's time, s).
+the outcome entries of `common.rollout.step_outcome`: "accepted" (bool), "reason" (int, index into
+common.rollout.REASON_CODES), "success" (bool), "start_dist" (start–target distance, m; AES = steps / start_dist
+in mm), "stage" (int, the TFM stage that decided, index into common.transition.STAGE_CODES) and "check_s" (the
+check's time, s), besides reward, done, terminated and truncated.
 """
 
 from __future__ import annotations
@@ -14,10 +15,11 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from actors.mdp import REASON_CODES, PileMDP, State
+from actors.mdp import PileMDP, State
 from common.config import EnvConfig
 from common.observation import ACTION_DIM, KNN, PROPRIO_DIM
-from common.transition import STAGE_CODES, stage_and_time
+from common.rollout import REASON_CODES, step_outcome
+from common.transition import STAGE_CODES
 
 FEASIBILITY = ("tfm", "kinematic")
 
@@ -71,38 +73,24 @@ class PileEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
 
-    def _obs(self, accepted: bool, reason: str, success: bool, result=None) -> dict:
+    def _td(self, outcome: dict) -> TensorDict:
+        """The observation of the current state and a step's outcome entries (each of shape (1,))."""
         obs = {k: torch.from_numpy(v) for k, v in self.mdp.observe(self.state).items()}
-        obs["accepted"] = torch.tensor([accepted])
-        obs["reason"] = torch.tensor([REASON_CODES.index(reason)])
-        obs["success"] = torch.tensor([success])
-        obs["start_dist"] = torch.tensor([self.state.episode.start_target_dist], dtype=torch.float32)
-        stage, check_s = stage_and_time(result)
-        obs["stage"] = torch.tensor([stage])
-        obs["check_s"] = torch.tensor([check_s], dtype=torch.float32)
-        return obs
+        types = {"reward": torch.float32, "start_dist": torch.float32, "check_s": torch.float32}
+        out = {k: torch.tensor([v], dtype=types.get(k)) for k, v in outcome.items()}
+        return TensorDict({**obs, **out}, batch_size=[])
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         self.state = self.mdp.reset(int(self._rng.integers(2**63 - 1)))
-        obs = self._obs(False, "ok", False)
-        false = torch.zeros(1, dtype=torch.bool)
-        return TensorDict({**obs, "done": false, "terminated": false.clone(), "truncated": false.clone()}, batch_size=[])
+        start = {"accepted": False, "reason": 0, "success": False, "start_dist": self.state.episode.start_target_dist,
+                 "stage": 0, "check_s": 0.0, "done": False, "terminated": False, "truncated": False}
+        return self._td(start)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict["action"].detach().cpu().numpy()
         step, _, result = self.mdp.step(self.state, action, self.checker)
         self.state = step.state
-        obs = self._obs(step.accepted, step.reason, step.success, result)
-        return TensorDict(
-            {
-                **obs,
-                "reward": torch.tensor([step.reward], dtype=torch.float32),
-                "done": torch.tensor([step.terminated or step.truncated]),
-                "terminated": torch.tensor([step.terminated]),
-                "truncated": torch.tensor([step.truncated]),
-            },
-            batch_size=[],
-        )
+        return self._td(step_outcome(step, result, self.state.episode.start_target_dist))
 
 
 def make_env(kind: str = "E1", n_piles: int = 600, seed: int = 0, feasibility: str = "tfm", **overrides) -> PileEnv:

@@ -62,9 +62,9 @@ def greedy_policy(mdp: PileMDP, checker, seed: int = 0, tries: int = 32):
 def checkpoint_policy(path: str, deterministic: bool = False):
     """The actor of a PPO checkpoint (learner.ppo) as an `act` function: sampled actions by default, tanh(μ) with
     `deterministic` (a deterministic policy repeats a rejected action: the state does not change)."""
-    from learner.ppo import PPOLearner
+    from common.policy import load_checkpoint_actor
 
-    return module_policy(PPOLearner.from_checkpoint(path)[0].actor, deterministic)
+    return module_policy(load_checkpoint_actor(path), deterministic)
 
 
 def module_policy(actor, deterministic: bool = False):

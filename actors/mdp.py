@@ -19,12 +19,10 @@ from actors.reach import ReachSearch
 from common.config import EnvConfig
 from common.observation import HEIGHT_SCALE, KNN, REJECTIONS_CAP, REJECTIONS_SCALE
 from common.robot import TRIPODS, Hexapod, euler_to_matrix, plane_attitude
+from common.rollout import BOUNDARY
 from common.terrain import Terrain, make_terrain
 from common.transition import FeasibilityResult, Reason, TransitionRequest
 
-BOUNDARY = "boundary"
-REASON_CODES: tuple[str, ...] = ("ok", BOUNDARY) + tuple(r.value for r in Reason if r is not Reason.OK)
-"""Integer code of every step outcome, as written in the observation's "reason" entry."""
 SELECTOR_MAPPINGS = ("reachable", "all")
 SELECTOR_RANKINGS = ("intended", "reached")
 MAX_RESETS = 1000
@@ -93,7 +91,7 @@ class StepResult:
     terminated: bool
     truncated: bool
     accepted: bool
-    reason: str  # one of REASON_CODES
+    reason: str  # one of common.rollout.REASON_CODES
     success: bool
 
 

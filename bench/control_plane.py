@@ -23,14 +23,13 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 from bench.requests import make_requests
 from common.bus import free_endpoint, open_session
 from common.config import BusConfig
 from common.transition import FeasibilityResult, Reason, Stage
-from deploy.procs import cpu_seconds
+from common.lifecycle import cpu_seconds, stop_requested
 from deploy.cli import parser
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -52,8 +51,7 @@ def serve_sim(endpoint: str, run: str, ids: list[str], solve_s: float, queue: in
     """A simulated worker host: one session, one `Worker` per id, until SIGTERM."""
     from feasibility_workers.worker import Worker
 
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_requested()
     with open_session(endpoint) as bus:
         workers = [Worker(bus, run, wid, tfm=SleepTFM(solve_s), metrics_period=5.0, queue_size=queue).start()
                    for wid in ids]

@@ -38,7 +38,8 @@ import sys
 import tempfile
 import time
 
-from bench.pool import _machine_busy, bench as pool_bench
+from bench.pool import bench as pool_bench
+from common.lifecycle import machine_busy_seconds
 from bench.requests import nlp_requests
 from common.bus import free_endpoint, router
 
@@ -55,12 +56,12 @@ def _run(cmd: list[str], timeout: float) -> tuple[float, float]:
     """Run `python -m ...`; (wall s, cores used on the machine by other programs meanwhile). Our own CPU is the
     child's and its descendants' (all reaped: RUSAGE_CHILDREN). Raises on a non-zero exit."""
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    t0, busy0, ours0 = time.perf_counter(), _machine_busy(), _children_cpu()
+    t0, busy0, ours0 = time.perf_counter(), machine_busy_seconds(), _children_cpu()
     r = subprocess.run([sys.executable, "-m", *cmd], env=env, capture_output=True, text=True, timeout=timeout)
     if r.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd[:1])} exited {r.returncode}:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}")
     wall = time.perf_counter() - t0
-    other = (_machine_busy() - busy0) - (_children_cpu() - ours0)
+    other = (machine_busy_seconds() - busy0) - (_children_cpu() - ours0)
     return wall, max(0.0, other / wall)
 
 

@@ -28,10 +28,10 @@ import sys
 import time
 from contextlib import nullcontext
 
-import numpy as np
 
 from bench.requests import make_requests, nlp_requests, record_requests
 from common.bus import Bus, free_endpoint, open_session, router
+from common.lifecycle import cpu_seconds, machine_busy_seconds
 from common.transition import TransitionRequest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -58,21 +58,6 @@ def stop_workers(procs: list[subprocess.Popen], timeout: float = 10.0) -> list[i
             p.kill()
             codes.append(p.wait())
     return codes
-
-
-def _proc_cpu(pid: int) -> float:
-    """User + system CPU seconds of a process so far (Linux /proc)."""
-    with open(f"/proc/{pid}/stat") as f:
-        parts = f.read().rsplit(")", 1)[1].split()
-    return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _machine_busy() -> float:
-    """CPU seconds all cores have spent busy so far (Linux /proc/stat)."""
-    with open("/proc/stat") as f:
-        v = [int(x) for x in f.readline().split()[1:]]
-    idle = v[3] + v[4]
-    return (sum(v[:8]) - idle) / os.sysconf("SC_CLK_TCK")
 
 
 def replay(dispatcher, requests: list[TransitionRequest], concurrency: int) -> tuple[float, dict]:
@@ -102,11 +87,11 @@ def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1, hu
             replay(d, requests[: 8 * m], concurrency)  # warm-up: first solves, connections
             best = None
             for _ in range(repeat):
-                cpu0, wcpu0, busy0 = time.process_time(), [_proc_cpu(p.pid) for p in procs], _machine_busy()
+                cpu0, wcpu0, busy0 = time.process_time(), [cpu_seconds(p.pid) for p in procs], machine_busy_seconds()
                 wall, reasons = replay(d, requests, concurrency)
                 cpu = time.process_time() - cpu0  # this process: dispatcher + router + Zenoh threads
-                wcpu = [_proc_cpu(p.pid) - c for p, c in zip(procs, wcpu0)]
-                others = _machine_busy() - busy0 - cpu - sum(wcpu)  # everything else on the machine
+                wcpu = [cpu_seconds(p.pid) - c for p, c in zip(procs, wcpu0)]
+                others = machine_busy_seconds() - busy0 - cpu - sum(wcpu)  # everything else on the machine
                 if best is None or wall < best[0]:
                     best = (wall, reasons, cpu, wcpu, others)
             wall, reasons, cpu, wcpu, others = best

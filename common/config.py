@@ -393,6 +393,11 @@ class BusConfig:
     bench.pipeline: see the README's runtime table."""
 
 
+def config_from_dict(cls, d: dict):
+    """A config dataclass from its `asdict` form (as stored in checkpoints and config.json): lists become tuples."""
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
 def piles_arg(text: str) -> tuple[int, ...]:
     """The --piles option: one Np ("600") or several ("400,500,600": each episode draws one)."""
     try:

@@ -443,3 +443,16 @@ def load_actor_weights(actor: nn.Module, weights: dict) -> int:
         if isinstance(m, FieldEncoder):
             m.clear_cache()
     return int(np.asarray(weights[WEIGHTS_VERSION_KEY])) if WEIGHTS_VERSION_KEY in weights else -1
+
+
+def load_checkpoint_actor(path) -> ProbabilisticActor:
+    """The actor of a PPO checkpoint (a file, or a run / shipped-checkpoint directory), built from the policy
+    config stored in it (learner.ppo writes it; common.checkpoint reads it)."""
+    from common import checkpoint as ckpt
+    from common.config import config_from_dict
+
+    state = ckpt.load(path)
+    actor = make_actor(config_from_dict(PolicyConfig, state["config"]["policy"]))
+    actor.load_state_dict(state["actor"])
+    return actor
+

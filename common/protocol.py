@@ -31,7 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 from common.codec import ProtocolError, packb, to_numpy, to_torch, unpackb
-from common.transition import FeasibilityResult, Reason, Stage, TransitionRequest
+from common.transition import ARRAY_SHAPES, FeasibilityResult, Reason, Stage, TransitionRequest
 
 __all__ = [
     "SCHEMA_VERSION", "ProtocolError", "keys", "FeasibilityRequest", "FeasibilityBatch", "FeasibilityReply", "ErrorReply", "Weights",
@@ -226,11 +226,9 @@ def _one_of(values) -> Check:
     return c
 
 
-_V3 = _array((3,), "iuf")
-_F33 = _array((3, 3), "iuf")
 TRANSITION_SPEC = {
-    "com0": _V3, "euler0": _V3, "com1": _V3, "euler1": _V3, "stance_feet": _F33, "swing_feet": _F33,
-    "stance_tripod": _one_of({0, 1}), "duration": _float,
+    **{k: _array(shape, "iuf") for k, shape in ARRAY_SHAPES.items()}, "stance_tripod": _one_of({0, 1}),
+    "duration": _float,
 }
 """Shape of `TransitionRequest.as_dict()` on the wire."""
 RESULT_SPEC = {
@@ -242,26 +240,33 @@ RESULT_SPEC = {
 
 
 # ----- messages ------------------------------------------------------------------------------------------------------
+def wire(check: Check, **default):
+    """A message field with its wire check (dataclass field metadata); `default=` / `default_factory=` as for
+    `dataclasses.field`. A message's fields and their checks are declared once, here."""
+    return field(metadata={"check": check}, **default)
+
+
+def spec(cls) -> dict[str, Check]:
+    """Field name → wire check of a message class."""
+    return {f.name: f.metadata["check"] for f in fields(cls)}
+
+
 @dataclass
 class FeasibilityRequest:
     """Actor → worker (payload of a `get` on `keys.worker`). Ask the TFM about one transition."""
 
     TYPE = "feas_req"
-    SPEC = {"request_id": _rid, "transition": _record(TRANSITION_SPEC), "attempt": _nonneg_int}
 
-    request_id: int | str
+    request_id: int | str = wire(_rid)
     """Caller's id; echoed in the reply so that retries and late duplicates can be matched."""
-    transition: dict
+    transition: dict = wire(_record(TRANSITION_SPEC))
     """`TransitionRequest.as_dict()`."""
-    attempt: int = 0
+    attempt: int = wire(_nonneg_int, default=0)
     """0 for the first dispatch, +1 for each retry."""
 
     @classmethod
     def of(cls, request_id, request: TransitionRequest, attempt: int = 0) -> "FeasibilityRequest":
-        d = request.as_dict()
-        for k in ("com0", "euler0", "com1", "euler1", "stance_feet", "swing_feet"):
-            d[k] = np.asarray(d[k], dtype=np.float64)
-        return cls(request_id, d, attempt)
+        return cls(request_id, request.as_dict(), attempt)
 
     def transition_request(self) -> TransitionRequest:
         return TransitionRequest.from_dict(self.transition)
@@ -276,9 +281,8 @@ class FeasibilityBatch:
 
     TYPE = "feas_batch"
     MAX_REQUESTS = 64
-    SPEC = {"requests": _list_of(_record(FeasibilityRequest.SPEC), 1, MAX_REQUESTS)}
 
-    requests: list
+    requests: list = wire(_list_of(_record(spec(FeasibilityRequest)), 1, MAX_REQUESTS))
     """The fields of each `FeasibilityRequest` (maps); `items()` gives the messages."""
 
     @classmethod
@@ -294,12 +298,11 @@ class FeasibilityReply:
     """Worker → actor (reply to a `FeasibilityRequest`)."""
 
     TYPE = "feas_rep"
-    SPEC = {"request_id": _rid, "result": _record(RESULT_SPEC), "worker_id": _str}
 
-    request_id: int | str
-    result: dict
+    request_id: int | str = wire(_rid)
+    result: dict = wire(_record(RESULT_SPEC))
     """`FeasibilityResult.as_dict()`."""
-    worker_id: str
+    worker_id: str = wire(_str)
 
     @classmethod
     def of(cls, request_id, result: FeasibilityResult, worker_id: str) -> "FeasibilityReply":
@@ -315,15 +318,14 @@ class ErrorReply:
 
     TYPE = "error"
     CODES = ("malformed", "busy", "internal")
-    SPEC = {"request_id": _opt(_rid), "code": _one_of(set(CODES)), "message": _str, "worker_id": _str}
 
-    request_id: int | str | None
+    request_id: int | str | None = wire(_opt(_rid))
     """None when the request was too malformed to read its id."""
-    code: str
+    code: str = wire(_one_of(set(CODES)))
     """"malformed" (do not retry: the request itself is wrong), "busy" (retry elsewhere), "internal" (worker
     bug; retry elsewhere)."""
-    message: str
-    worker_id: str
+    message: str = wire(_str)
+    worker_id: str = wire(_str)
 
 
 @dataclass
@@ -331,13 +333,12 @@ class Weights:
     """Learner → actors on `keys.weights` (and `keys.latest_weights`): a flat state dict."""
 
     TYPE = "weights"
-    SPEC = {"version": _nonneg_int, "state": _dict_of(_array(kind="biuf"), nonempty=True), "learner": _nonneg_int}
 
-    version: int
+    version: int = wire(_nonneg_int)
     """Learner's policy version (number of optimiser phases); stamped on every frame acted with it."""
-    state: dict
+    state: dict = wire(_dict_of(_array(kind="biuf"), nonempty=True))
     """name → array (numpy on encode or decode, torch when decoded with tensors="torch")."""
-    learner: int = 0
+    learner: int = wire(_nonneg_int, default=0)
     """Incarnation of the learner process (random per process). Another value means the learner restarted: its
     versions start again from its checkpoint, and frames acted with the old learner's weights are stale."""
 
@@ -361,26 +362,20 @@ class RolloutBatch:
     """
 
     TYPE = "rollout"
-    SPEC = {
-        "actor_id": _str, "seq": _nonneg_int, "policy_version": _array((None,), "iu"),
-        "frames": _dict_of(_array(kind="biuf", ndim_min=1), nonempty=True),
-        "fields": _dict_of(_array(kind="biuf", ndim_min=1), nonempty=True),
-        "field_index": _array((None,), "iu"), "info": _dict_of(_scalar),
-    }
     CHECK = _check_rollout
 
-    actor_id: str
-    seq: int
+    actor_id: str = wire(_str)
+    seq: int = wire(_nonneg_int)
     """Per-actor batch counter from 0; a gap means a lost batch."""
-    policy_version: np.ndarray
+    policy_version: np.ndarray = wire(_array((None,), "iu"))
     """(T,) int: learner version of the weights each frame was acted with."""
-    frames: dict
+    frames: dict = wire(_dict_of(_array(kind="biuf", ndim_min=1), nonempty=True))
     """name → (T, ...) array (obs, action, log-prob, reward, done, ...)."""
-    fields: dict
+    fields: dict = wire(_dict_of(_array(kind="biuf", ndim_min=1), nonempty=True))
     """name → (F, ...) array: the F distinct pile fields of these frames (e.g. padded piles and masks)."""
-    field_index: np.ndarray
+    field_index: np.ndarray = wire(_array((None,), "iu"))
     """(T,) int in [0, F): which field each frame belongs to."""
-    info: dict = field(default_factory=dict)
+    info: dict = wire(_dict_of(_scalar), default_factory=dict)
     """Free scalars (episode returns, env kind, ...)."""
 
 
@@ -389,13 +384,12 @@ class Metrics:
     """Any role → `keys.metrics(run, role, id)`, about once a second."""
 
     TYPE = "metrics"
-    SPEC = {"role": _str, "id": _str, "time": _float, "values": _dict_of(_scalar)}
 
-    role: str
-    id: str
-    time: float
+    role: str = wire(_str)
+    id: str = wire(_str)
+    time: float = wire(_float)
     """Wall clock (s since the epoch) of the measurement."""
-    values: dict
+    values: dict = wire(_dict_of(_scalar))
     """name → scalar, SI units (seconds, not milliseconds)."""
 
 
@@ -404,13 +398,12 @@ class Status:
     """Any role → `keys.status(run, role, id)` on state changes ("ready", "stopping", ...)."""
 
     TYPE = "status"
-    SPEC = {"role": _str, "id": _str, "time": _float, "state": _str, "detail": _dict_of(_scalar)}
 
-    role: str
-    id: str
-    time: float
-    state: str
-    detail: dict = field(default_factory=dict)
+    role: str = wire(_str)
+    id: str = wire(_str)
+    time: float = wire(_float)
+    state: str = wire(_str)
+    detail: dict = wire(_dict_of(_scalar), default_factory=dict)
 
 
 @dataclass
@@ -418,12 +411,11 @@ class Scale:
     """Operator → `keys.control_workers(run)`: the launcher (deploy.local) runs this many workers from now on."""
 
     TYPE = "scale"
-    SPEC = {"workers": _nonneg_int, "sender": _str, "time": _float}
 
-    workers: int
-    sender: str
+    workers: int = wire(_nonneg_int)
+    sender: str = wire(_str)
     """Who asked (user@host), for the launcher's log."""
-    time: float
+    time: float = wire(_float)
 
 
 MESSAGE_TYPES = {
@@ -441,7 +433,7 @@ reply ~0.6 kB, the default policy's weights 0.77 MB, a 64-frame rollout segment 
 
 
 def _validate(cls, d: dict):
-    _record(cls.SPEC)(d)
+    _record(spec(cls))(d)
     msg = cls(**d)
     extra = getattr(cls, "CHECK", None)
     if extra is not None:

@@ -78,22 +78,21 @@ class TransitionRequest:
     """T (s)."""
 
     def as_dict(self) -> dict:
-        return {
-            "com0": self.com0,
-            "euler0": self.euler0,
-            "com1": self.com1,
-            "euler1": self.euler1,
-            "stance_feet": self.stance_feet,
-            "swing_feet": self.swing_feet,
-            "stance_tripod": int(self.stance_tripod),
-            "duration": float(self.duration),
-        }
+        """The wire form: float64 arrays (ARRAY_SHAPES), an int and a float."""
+        return {**{k: np.asarray(getattr(self, k), dtype=np.float64) for k in ARRAY_SHAPES},
+                "stance_tripod": int(self.stance_tripod), "duration": float(self.duration)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "TransitionRequest":
         """Build from a decoded mapping; arrays become float64. Shapes are checked by the TFM, not here."""
-        arr = {k: np.asarray(d[k], dtype=np.float64) for k in ("com0", "euler0", "com1", "euler1", "stance_feet", "swing_feet")}
-        return cls(**arr, stance_tripod=int(d["stance_tripod"]), duration=float(d["duration"]))
+        return cls(**{k: np.asarray(d[k], dtype=np.float64) for k in ARRAY_SHAPES},
+                   stance_tripod=int(d["stance_tripod"]), duration=float(d["duration"]))
+
+
+ARRAY_SHAPES: dict[str, tuple[int, ...]] = {
+    "com0": (3,), "euler0": (3,), "com1": (3,), "euler1": (3,), "stance_feet": (3, 3), "swing_feet": (3, 3),
+}
+"""The array fields of a `TransitionRequest` and their shapes (the wire check of common.protocol uses them)."""
 
 
 @dataclass

@@ -233,7 +233,7 @@ def validate(checkpoint: str, env: str, piles: int, episodes: int, feasibility: 
                         ("piles", piles, 10)):
         if v < lo:
             raise ValueError(f"{name} must be at least {lo}, got {v}")
-    from learner import checkpoint as ckpt
+    from common import checkpoint as ckpt
 
     checkpoint = ckpt.resolve(checkpoint)
     try:

@@ -6,9 +6,9 @@ order). Each child runs through this module's bootstrap,
 
     python -m deploy.procs MODULE [ARGS...]
 
-which asks Linux to send it SIGTERM when the launcher dies (prctl PR_SET_PDEATHSIG, even after a SIGKILL of the
-launcher) and then runs `python -m MODULE ARGS...` in the same interpreter. Children also get
-HEXAPOD_PARENT_PID (the actor and learner check it too, where prctl is unavailable).
+which asks Linux to send it SIGTERM when the launcher dies (`common.lifecycle.die_with_parent`) and then runs
+`python -m MODULE ARGS...` in the same interpreter. Children also get HEXAPOD_PARENT_PID (the actor and learner
+check it too, where prctl is unavailable).
 """
 
 from __future__ import annotations
@@ -18,22 +18,12 @@ import runpy
 import signal
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 
+from common.lifecycle import PARENT_ENV, cpu_seconds, die_with_parent
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_seconds(pid: int) -> float | None:
-    """User + system CPU seconds of a live (or not yet reaped) process, from /proc/<pid>/stat; None if gone."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            parts = f.read().rsplit(")", 1)[1].split()
-    except (FileNotFoundError, ProcessLookupError, IndexError):
-        return None
-    return (int(parts[11]) + int(parts[12])) / CLK_TCK
 
 
 @dataclass
@@ -57,7 +47,7 @@ class Child:
 
     def start(self) -> "Child":
         env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""),
-                   HEXAPOD_PARENT_PID=str(os.getpid()), PYTHONUNBUFFERED="1")
+                   PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())})
         os.makedirs(os.path.dirname(self.log_path), exist_ok=True)
         with open(self.log_path, "ab") as log:
             # Own session: a terminal Ctrl-C reaches only the launcher, which then stops the children in order
@@ -134,35 +124,6 @@ def stop_in_order(groups: list[tuple[list[Child], float]], force=lambda: False, 
                 log(f"[local] {c.name} did not stop in {timeout:.0f} s: killed")
                 c.popen.kill()
             c.popen.wait()
-
-
-def die_with_parent(sig: int = signal.SIGTERM) -> None:
-    """Get `sig` when the parent process exits (Linux prctl PR_SET_PDEATHSIG; a no-op elsewhere)."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        PR_SET_PDEATHSIG = 1
-        libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
-    except (OSError, AttributeError):
-        return
-    expected = os.environ.get("HEXAPOD_PARENT_PID")
-    if expected and os.getppid() != int(expected):  # the launcher died before prctl took effect
-        os.kill(os.getpid(), sig)
-    threading.Thread(target=_exit_after_orphaned, args=(os.getppid(),), daemon=True).start()
-
-
-ORPHAN_GRACE = 10.0
-"""Seconds an orphaned child may take over its own clean shutdown before it is ended."""
-
-
-def _exit_after_orphaned(parent: int) -> None:
-    """Backstop of PR_SET_PDEATHSIG: with the launcher (and the Zenoh router it hosts) gone, a clean shutdown can
-    block in the bus (seen once under load: an actor still alive a minute later); end the process then."""
-    while os.getppid() == parent:
-        time.sleep(0.5)
-    time.sleep(ORPHAN_GRACE)
-    os._exit(70)
 
 
 def main(argv: list[str]) -> None:

@@ -15,13 +15,12 @@ DIR/ca.pem; with `--users`, peers are connected over tls/. SIGINT/SIGTERM stop i
 from __future__ import annotations
 
 import os
-import signal
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from common.bus import DEPLOY, ROUTER_CONFIG, open_session
+from common.lifecycle import stop_requested
 from deploy.cli import parser
 
 SECURE_CONFIG = DEPLOY / "zenoh_router_secure.json5"
@@ -103,9 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         hub = start(cfg)
     except (ValueError, OSError, ConnectionError) as e:
         ap.error(str(e))
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_requested()
     with hub:
         print(f"router listening on {', '.join(cfg.listen)}" + (f", peers {', '.join(cfg.connect)}" if cfg.connect else "")
               + (" (logins and ACL on)" if cfg.users else ""), flush=True)

@@ -20,7 +20,7 @@ import os
 import shutil
 import sys
 
-from learner import checkpoint as ckpt
+from common import checkpoint as ckpt
 
 
 def ship(run_dir: str, dest: str, note: str = "") -> dict:

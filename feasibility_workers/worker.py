@@ -26,7 +26,7 @@ one_thread()  # before numpy (and CasADi's BLAS) is imported: one core per worke
 
 import argparse  # noqa: E402
 import queue  # noqa: E402
-import signal  # noqa: E402
+from common.lifecycle import stop_requested  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
@@ -313,8 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     tfm = TFM(tfm_cfg=TFMConfig(certificate=args.certificate), mode=args.mode)
     with open_session(args.endpoint, path=args.config) as bus:
         worker = Worker(bus, args.run, args.id, tfm=tfm, queue_size=args.queue, metrics_period=args.metrics_period)
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: worker.request_stop())
+        stop_requested(worker.request_stop)
         worker.declare()
         print(f"worker {args.id} ready on {worker.key} (TFM built in {tfm.build_s:.2f} s)", flush=True)
         worker.serve()

@@ -10,7 +10,7 @@
 - Batches: segments are buffered by length T; once `--frames-per-batch` frames (B = frames / T rows) are there,
   segments whose oldest frame is more than `--max-policy-lag` versions behind the learner are dropped (a segment
   is the unit: the [B, T] layout needs whole rows) and the newest B rows are assembled
-  (`actors.actor.unpack_segments`) and given to `PPOLearner.update`.
+  (`common.rollout.unpack_segments`) and given to `PPOLearner.update`.
 - TensorBoard under <logdir>/<name>/: every scalar of deploy.serial (same tags, among them tfm/certified_share,
   tfm/stage/<stage> and tfm/check_ms/<stage> from the frames' "stage" and "check_s"), plus perf/env_steps_s
   (actors' collection rate), perf/feasibility_requests_s, pool/solve_p50_s, pool/solve_p95_s, pool/workers_alive,
@@ -43,9 +43,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import queue
-import signal
 import sys
-import threading
 import time
 from collections import defaultdict, deque
 from dataclasses import asdict
@@ -55,6 +53,7 @@ import torch
 from common import protocol as P
 from common.config import BusConfig, PolicyConfig, PPOConfig, TrainConfig, env_piles, piles_arg, run_name
 from common.guard import Refusals, finite, number
+from common.lifecycle import StopFlag
 from learner.plan_view import PlanView, log_plan
 
 LEARNER_ID = "learner"
@@ -67,7 +66,7 @@ class Inbox:
     Per (actor, incarnation) it tracks the next expected seq: a higher seq records a gap (missing seqs), a lower
     one is accepted only if it was missing (late), otherwise it is a duplicate and dropped. The first seq seen of
     a source starts its count (a learner restarted mid-run meets actors at seq > 0). Every payload is untrusted:
-    one that does not decode, or (with `layout`) cannot be trained on (`actors.actor.check_segment`), is refused
+    one that does not decode, or (with `layout`) cannot be trained on (`common.rollout.check_segment`), is refused
     and counted; a segment acted for another learner incarnation, or with a version this learner has not
     published yet, is `stale` (left over from before a learner restart) and dropped."""
 
@@ -105,7 +104,7 @@ class Inbox:
     def drain(self, timeout: float = 0.0, limit: int = 10_000, version: int | None = None) -> list[P.RolloutBatch]:
         """New segments in arrival order; waits up to `timeout` s for the first. `version`: the learner's
         current one (newer frames are stale)."""
-        from actors.actor import check_segment
+        from common.rollout import check_segment
 
         out = []
         for _ in range(limit):
@@ -358,20 +357,6 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     return cfg, a
 
 
-class _Stop:
-    """SIGTERM / SIGINT, or the launcher (HEXAPOD_PARENT_PID) gone."""
-
-    def __init__(self):
-        self.event = threading.Event()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: self.event.set())
-
-    def __bool__(self) -> bool:
-        from actors.actor import parent_gone
-
-        return self.event.is_set() or parent_gone()
-
-
 class SteadyClock:
     """Training throughput between update *starts*: a learner waiting for frames starts each update with an
     (almost) empty buffer, so the frames trained on between two starts are the frames collected in between."""
@@ -419,7 +404,7 @@ class LearnerProcess:
             json.dump({"train": asdict(cfg), "policy": asdict(self.learner.policy_cfg),
                        "ppo": asdict(self.learner.cfg),
                        "distributed": {"run": a.run, "max_policy_lag": a.max_policy_lag}}, f, indent=1)
-        from actors.actor import segment_layout
+        from common.rollout import segment_layout
         from common.config import EnvConfig
 
         self.incarnation = int.from_bytes(os.urandom(6), "little")
@@ -468,7 +453,7 @@ class LearnerProcess:
 
     def train(self, segs: list[P.RolloutBatch]) -> None:
         """One PPO update on B segments; the new weights out; TensorBoard; periodic checkpoint."""
-        from actors.actor import unpack_segments
+        from common.rollout import unpack_segments
         from learner.metrics import batch_stats, episode_records
         from learner.ppo import count_fields
 
@@ -551,7 +536,7 @@ class LearnerProcess:
 def run(cfg: TrainConfig, a: argparse.Namespace) -> int:
     from common.bus import open_session
 
-    stop = _Stop()
+    stop = StopFlag()
     if a.threads:
         torch.set_num_threads(a.threads)
     with open_session(a.endpoint, path=a.config) as bus:

@@ -9,13 +9,9 @@ from collections import deque
 import torch
 from tensordict import TensorDictBase
 
+from common.rollout import REASON_CODES
 from common.transition import STAGE_CODES
 
-try:
-    from actors.mdp import REASON_CODES
-except Exception:  # pragma: no cover - the learner may run without the actor package's dependencies
-    REASON_CODES = ("ok", "boundary", "kinematic_start", "kinematic_end", "swing_unreachable", "dynamics",
-                    "time_limit", "invalid_input")
 
 
 def batch_stats(batch: TensorDictBase) -> dict[str, float]:

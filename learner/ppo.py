@@ -27,10 +27,10 @@ from tensordict import TensorDictBase
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from common.config import PolicyConfig, PPOConfig
+from common.config import PolicyConfig, PPOConfig, config_from_dict
 from common.policy import (OBS_KEYS, enable_field_cache, export_actor_weights, load_actor_weights, make_actor,
                            make_critic)
-from learner import checkpoint as ckpt
+from common import checkpoint as ckpt
 
 CHECKPOINT_FORMAT = 1
 REQUIRED_KEYS = (
@@ -42,13 +42,6 @@ REQUIRED_KEYS = (
     ("next", "done"),
     ("next", "terminated"),
 )
-
-
-def _cfg_from_dict(cls, d: dict):
-    kw = {}
-    for k, v in d.items():
-        kw[k] = tuple(v) if isinstance(v, list) else v
-    return cls(**kw)
 
 
 class PPOLearner:
@@ -266,8 +259,8 @@ class PPOLearner:
     def from_checkpoint(cls, path, ppo_overrides: dict | None = None) -> tuple["PPOLearner", dict]:
         """A learner rebuilt from the configs stored in `path` and resumed; returns (learner, extra)."""
         state = ckpt.load(path)
-        pol = _cfg_from_dict(PolicyConfig, state["config"]["policy"])
-        ppo = _cfg_from_dict(PPOConfig, {**state["config"]["ppo"], **(ppo_overrides or {})})
+        pol = config_from_dict(PolicyConfig, state["config"]["policy"])
+        ppo = config_from_dict(PPOConfig, {**state["config"]["ppo"], **(ppo_overrides or {})})
         learner = cls(pol, ppo)
         return learner, learner.load_state_dict(state)
 

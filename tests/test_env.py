@@ -5,8 +5,9 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from actors.env import PileEnv, make_env
-from actors.mdp import BOUNDARY, REASON_CODES, STALL_MOVE, STANCE_BISECTIONS, PileMDP, State
+from actors.env import make_env
+from actors.mdp import BOUNDARY, STALL_MOVE, STANCE_BISECTIONS, PileMDP, State
+from common.rollout import REASON_CODES
 from common.config import EnvConfig
 from common.robot import TRIPODS
 from common.terrain import Terrain

@@ -16,9 +16,9 @@ import pytest
 import torch
 from zenoh.handlers import Callback
 
-from actors.actor import Actor, LocalFeasibility, PoolFeasibility, WeightsFollower, unpack_segments
+from actors.actor import Actor, LocalFeasibility, PoolFeasibility, WeightsFollower
 from actors.dispatcher import Dispatcher
-from actors.mdp import REASON_CODES
+from common.rollout import REASON_CODES, unpack_segments
 from common import protocol as P
 from common.bus import open_session
 from common.config import EnvConfig, PolicyConfig
@@ -404,7 +404,7 @@ def test_segments_are_checked_against_the_layout_before_training(tfm):
     entry named: indices out of range, NaN, an entry missing, another field size, actions outside [-1, 1]."""
     import dataclasses
 
-    from actors.actor import check_segment, segment_layout
+    from common.rollout import check_segment, segment_layout
 
     segs = []
     run_until(make_local_actor(tfm, "a0", segs.append, n_envs=1, segment=8), 1)
