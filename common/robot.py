@@ -28,17 +28,22 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def rotation_rows(roll, pitch, yaw, lib=math) -> list[list]:
+    """The entries of the body→world rotation R = R_z(yaw) R_y(pitch) R_x(roll), as three rows of three, in any
+    library with cos and sin (math for one pose, numpy for a batch, CasADi for the NLP): the one place the matrix
+    is written."""
+    cr, sr, cp, sp, cy, sy = lib.cos(roll), lib.sin(roll), lib.cos(pitch), lib.sin(pitch), lib.cos(yaw), lib.sin(yaw)
+    return [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+
+
 def euler_to_matrix(euler) -> np.ndarray:
     """Body→world rotation R = R_z(yaw) R_y(pitch) R_x(roll) for euler = (roll, pitch, yaw)."""
     r, p, y = (float(v) for v in euler)  # scalar math: several times faster than numpy on 3 numbers
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
+    return np.array(rotation_rows(r, p, y))
 
 
 def plane_attitude(points: np.ndarray, yaw: float = 0.0) -> np.ndarray:

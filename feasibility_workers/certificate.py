@@ -30,13 +30,12 @@ rest, 4 Δr / T² against the sine's π²/2 Δr / T²), which matters when frict
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from feasibility_workers.tfm import _rot_sx
+from feasibility_workers.tfm import euler_rate_matrix, rotation
 
 N_ROWS = 15
 """Pyramid rows per interval: 4 friction rows and u_z ≥ 0 for each of the three stance feet."""
@@ -114,13 +113,13 @@ class Certifier:
                 c = c + d[k]
         dk = [d[k] for k in range(n)] + [0]
         v = [dk[k] * dr / dt for k in range(n + 1)]
-        w = [_euler_rate_matrix_sx(th[k]) @ (dk[k] * dth) / dt for k in range(n + 1)]
+        w = [euler_rate_matrix(th[k], ca) @ (dk[k] * dth) / dt for k in range(n + 1)]
         states = [ca.vertcat(r[k], v[k], th[k], w[k]) for k in range(1, n)]
         forces = []
         for k in range(n):
             force = (cfg.mass * (v[k + 1] - v[k]) / dt + ca.DM([0.0, 0.0, mg])) / mg  # Σ u_i
             tau_body = inertia * (w[k + 1] - w[k]) / dt + ca.cross(w[k], inertia * w[k])
-            tau = _rot_sx(th[k]) @ tau_body / mg  # Σ (p_i − r_k) × u_i, world frame
+            tau = rotation(th[k], ca) @ tau_body / mg  # Σ (p_i − r_k) × u_i, world frame
             forces.append(_least_norm_forces([f - r[k] for f in feet], force, tau))
         z = ca.vertcat(*states, *forces)
         g = tfm._g_fun(z, p)
@@ -241,12 +240,6 @@ def _least_norm_forces(q: list, force, tau):
     cols = [ca.cross(rows[1], rows[2]), ca.cross(rows[2], rows[0]), ca.cross(rows[0], rows[1])]  # adj(M) (M = Mᵀ)
     lam = (cols[0] * rhs[0] + cols[1] * rhs[1] + cols[2] * rhs[2]) / ca.dot(rows[0], cols[0])
     return ca.vertcat(*[force / 3 - ca.cross(ei, lam) for ei in e])
-
-
-def _euler_rate_matrix_sx(theta):
-    """E(θ): ω = E θ̇ for ZYX Euler angles (roll, pitch, yaw), the inverse of `tfm.euler_rate_inverse`."""
-    sp, cp, st, ct = ca.sin(theta[0]), ca.cos(theta[0]), ca.sin(theta[1]), ca.cos(theta[1])
-    return ca.vertcat(ca.horzcat(1, 0, -st), ca.horzcat(0, cp, sp * ct), ca.horzcat(0, -sp, cp * ct))
 
 
 def _skew(a: np.ndarray) -> np.ndarray:

@@ -29,8 +29,8 @@ import casadi as ca
 import numpy as np
 
 from common.config import RobotConfig, TerrainConfig, TFMConfig
-from common.robot import TRIPODS, Hexapod
-from common.transition import FeasibilityResult, Reason, Stage, TransitionRequest
+from common.robot import TRIPODS, Hexapod, rotation_rows
+from common.transition import ARRAY_SHAPES, FeasibilityResult, Reason, Stage, TransitionRequest
 
 NX = 12
 """State x = (r (3), v (3), θ = (roll, pitch, yaw) (3), ω body-frame angular velocity (3))."""
@@ -56,7 +56,7 @@ def validate(
     caller bug (a frame or unit mix-up), not a transition the robot could attempt.
     """
     arrays = {}
-    for name, shape in _SHAPES.items():
+    for name, shape in ARRAY_SHAPES.items():
         a = getattr(request, name)
         if not (isinstance(a, np.ndarray) and a.dtype == np.float64):
             try:
@@ -93,7 +93,6 @@ def validate(
     return None
 
 
-_SHAPES = {"com0": (3,), "euler0": (3,), "com1": (3,), "euler1": (3,), "stance_feet": (3, 3), "swing_feet": (3, 3)}
 _POSITIONS = ("com0", "com1", "stance_feet", "swing_feet")
 _POSITION_ROWS = [("com0", 0), ("com1", 0)] + [(n, i) for n in ("stance_feet", "swing_feet") for i in range(3)]
 """(field, row) of each row of the stacked positions that `validate` checks against the field rectangle."""
@@ -126,60 +125,92 @@ def endpoint_check(robot: Hexapod, request: TransitionRequest) -> Reason | None:
     return None
 
 
-# ----- the model, written once for CasADi SX and once for numpy --------------------------------------------------
+# ----- the model, written once for CasADi SX and numpy ----------------------------------------------------------
+class _Ops:
+    """The few vector operations the model needs, for its two representations: CasADi SX (column vectors: a state
+    (12, 1), forces (9, 1), feet (3, 3)) and numpy batches (a state (..., 12), forces (..., 3, 3), feet (3, 3))."""
+
+    def __init__(self, lib):
+        self.lib = lib
+        self.sx = lib is ca
+
+    def part(self, x, a: int, b: int):
+        return x[a:b] if self.sx else x[..., a:b]
+
+    def item(self, x, i: int):
+        return x[i] if self.sx else x[..., i]
+
+    def force(self, u, i: int):
+        return u[3 * i:3 * i + 3] if self.sx else u[..., i, :]
+
+    def foot(self, feet, i: int):
+        return feet[i, :].T if self.sx else feet[i]
+
+    def const(self, v):
+        return ca.DM(v) if self.sx else np.asarray(v, dtype=float)
+
+    def cross(self, a, b):
+        return ca.cross(a, b) if self.sx else np.cross(a, b)
+
+    def matrix(self, rows):
+        if self.sx:
+            return ca.vertcat(*[ca.horzcat(*r) for r in rows])
+        return np.stack([np.stack(np.broadcast_arrays(*r), -1) for r in rows], -2).astype(float)
+
+    def matvec(self, m, v, transpose: bool = False):
+        if self.sx:
+            return (m.T if transpose else m) @ v
+        return np.einsum("...ba,...b->...a" if transpose else "...ab,...b->...a", m, v)
+
+    def concat(self, parts):
+        return ca.vertcat(*parts) if self.sx else np.concatenate(parts, axis=-1)
+
+
+_NP, _SX = _Ops(np), _Ops(ca)
+
+
+def _ops(lib) -> _Ops:
+    return _SX if lib is ca else _NP
+
+
+def rotation(theta, lib=np):
+    """R(θ) body→world (`common.robot.rotation_rows`) of Euler angles θ: SX (3, 1) → SX (3, 3), numpy (..., 3) →
+    (..., 3, 3)."""
+    o = _ops(lib)
+    return o.matrix(rotation_rows(o.item(theta, 0), o.item(theta, 1), o.item(theta, 2), lib))
+
+
+def euler_rate_matrix(theta, lib=np):
+    """E(θ), mapping ZYX Euler rates θ̇ (roll, pitch, yaw) to body angular velocity ω = E θ̇ (the matrix of the
+    paper's eq. 10): [[1, 0, −sθ], [0, cφ, sφ cθ], [0, −sφ, cφ cθ]]."""
+    o = _ops(lib)
+    phi, th = o.item(theta, 0), o.item(theta, 1)
+    sp, cp, st, ct = lib.sin(phi), lib.cos(phi), lib.sin(th), lib.cos(th)
+    return o.matrix([[1, 0, -st], [0, cp, sp * ct], [0, -sp, cp * ct]])
+
+
 def euler_rate_inverse(theta, lib=np):
-    """E(θ)⁻¹, mapping body angular velocity ω to ZYX Euler rates θ̇ (roll, pitch, yaw).
-
-    ω = E θ̇ with E = [[1, 0, −sθ], [0, cφ, sφ cθ], [0, −sφ, cφ cθ]] (the matrix of the paper's eq. 10, which
-    maps Euler rates to ω, not the other way); its inverse is written out so the NLP has no symbolic solve.
-    Singular at pitch = ±90°, far outside any pose the boxes admit.
-    """
-    phi, th = theta[0], theta[1]
+    """E(θ)⁻¹, mapping body angular velocity ω to Euler rates θ̇, written out so the NLP has no symbolic solve.
+    Singular at pitch = ±90°, far outside any pose the boxes admit."""
+    o = _ops(lib)
+    phi, th = o.item(theta, 0), o.item(theta, 1)
     sp, cp, tt, ct = lib.sin(phi), lib.cos(phi), lib.tan(th), lib.cos(th)
-    rows = [[1, sp * tt, cp * tt], [0, cp, -sp], [0, sp / ct, cp / ct]]
-    if lib is np:
-        return np.array(rows, dtype=float)
-    return ca.vertcat(*[ca.horzcat(*r) for r in rows])
+    return o.matrix([[1, sp * tt, cp * tt], [0, cp, -sp], [0, sp / ct, cp / ct]])
 
 
-def _rot_sx(theta) -> ca.SX:
-    """Body→world rotation R_z(yaw) R_y(pitch) R_x(roll), the same matrix as `common.robot.euler_to_matrix`."""
-    r, p, y = theta[0], theta[1], theta[2]
-    cr, sr, cp, sp, cy, sy = ca.cos(r), ca.sin(r), ca.cos(p), ca.sin(p), ca.cos(y), ca.sin(y)
-    return ca.vertcat(
-        ca.horzcat(cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
-        ca.horzcat(sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
-        ca.horzcat(-sp, cp * sr, cp * cr),
-    )
-
-
-def _rot_np(theta: np.ndarray) -> np.ndarray:
-    """Body→world rotations for a batch of Euler angles (..., 3) → (..., 3, 3); as `euler_to_matrix`."""
-    r, p, y = theta[..., 0], theta[..., 1], theta[..., 2]
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.stack([
-        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
-        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
-        np.stack([-sp, cp * sr, cp * cr], -1),
-    ], -2)
-
-
-def srbd_rhs_np(robot: Hexapod, x: np.ndarray, u: np.ndarray, feet: np.ndarray) -> np.ndarray:
-    """ẋ of the single rigid body (eqs. 8–10), numpy, batched: states x (..., 12), scaled forces u (..., 3, 3)
-    at the stance feet (3, 3) → (..., 12)."""
-    cfg = robot.cfg
-    r, v, th, w = x[..., 0:3], x[..., 3:6], x[..., 6:9], x[..., 9:12]
-    inertia = np.asarray(cfg.inertia)
-    f = cfg.mass * cfg.gravity * u
-    acc = f.sum(axis=-2) / cfg.mass + np.array([0.0, 0.0, -cfg.gravity])
-    torque_world = np.cross(feet - r[..., None, :], f).sum(axis=-2)
-    torque_body = np.einsum("...ba,...b->...a", _rot_np(th), torque_world)  # Rᵀ τ
-    w_dot = (torque_body - np.cross(w, inertia * w)) / inertia
-    phi, pitch = th[..., 0], th[..., 1]
-    sp, cp, tt, ct = np.sin(phi), np.cos(phi), np.tan(pitch), np.cos(pitch)
-    w1, w2, w3 = w[..., 0], w[..., 1], w[..., 2]
-    th_dot = np.stack([w1 + sp * tt * w2 + cp * tt * w3, cp * w2 - sp * w3, (sp * w2 + cp * w3) / ct], -1)  # E⁻¹ ω
-    return np.concatenate([v, acc, th_dot, w_dot], axis=-1)
+def srbd_rhs(robot: Hexapod, x, u, feet, lib=np):
+    """ẋ = F(x, u) of the single rigid body, eqs. (8)–(10) with body-frame ω, for scaled forces u at the stance
+    feet (force = m g u): SX state (12, 1), forces (9, 1), feet (3, 3) → (12, 1); numpy states (..., 12),
+    forces (..., 3, 3), feet (3, 3) → (..., 12). The torque is Σ (p_i − r) × f_i."""
+    o, cfg = _ops(lib), robot.cfg
+    r, v, th, w = (o.part(x, 3 * k, 3 * k + 3) for k in range(4))
+    inertia = o.const(cfg.inertia)
+    forces = [cfg.mass * cfg.gravity * o.force(u, i) for i in range(3)]
+    acc = (forces[0] + forces[1] + forces[2]) / cfg.mass + o.const([0.0, 0.0, -cfg.gravity])
+    torque = sum(o.cross(o.foot(feet, i) - r, forces[i]) for i in range(3))
+    torque_body = o.matvec(rotation(th, lib), torque, transpose=True)  # Rᵀ τ
+    w_dot = (torque_body - o.cross(w, inertia * w)) / inertia
+    return o.concat([v, acc, o.matvec(euler_rate_inverse(th, lib), w), w_dot])
 
 
 def _rest_states(request: TransitionRequest) -> tuple[np.ndarray, np.ndarray]:
@@ -265,7 +296,7 @@ class TFM:
     # ----- construction -------------------------------------------------------------------------------------
     def _build(self):
         """The parametric NLP, as SX with expand=True (docs/notes.md: 2–3× faster than MX)."""
-        cfg, L, n = self.robot.cfg, self.layout, self.cfg.n_intervals
+        L, n = self.layout, self.cfg.n_intervals
         z = ca.SX.sym("z", L.nz)
         p = ca.SX.sym("p", L.np)
         x0, xT, T, mu = p[L.p_x0], p[L.p_xT], p[L.p_T], p[L.p_mu]
@@ -278,7 +309,7 @@ class TFM:
 
         g_dyn, g_box, g_fric = [], [], []
         for k in range(n):
-            g_dyn.append(xs[k + 1] - xs[k] - dt * self._rhs_sx(xs[k], us[k], feet))
+            g_dyn.append(xs[k + 1] - xs[k] - dt * srbd_rhs(self.robot, xs[k], us[k], feet, ca))
             for i in range(3):
                 ux, uy, uz = us[k][3 * i], us[k][3 * i + 1], us[k][3 * i + 2]
                 g_fric += [ux - mu * uz, -ux - mu * uz, uy - mu * uz, -uy - mu * uz]
@@ -313,25 +344,9 @@ class TFM:
         return base | {"max_iter": c.reference_max_iter, "tol": c.reference_tol, "max_wall_time": 1e6,
                        "max_cpu_time": 1e6}
 
-    def _rhs_sx(self, x, u, feet):
-        """ẋ = F(x, u): eqs. (8)–(10) with body-frame ω; the torque is Σ (p_i − r) × f_i = Σ f_i × (r − p_i)."""
-        cfg = self.robot.cfg
-        r, v, th, w = x[0:3], x[3:6], x[6:9], x[9:12]
-        inertia = ca.DM(cfg.inertia)
-        mg = cfg.mass * cfg.gravity
-        force_sum, torque = ca.SX.zeros(3), ca.SX.zeros(3)
-        for i in range(3):
-            f = mg * u[3 * i : 3 * i + 3]
-            force_sum += f
-            torque += ca.cross(feet[i, :].T - r, f)
-        acc = force_sum / cfg.mass + ca.DM([0.0, 0.0, -cfg.gravity])
-        torque_body = _rot_sx(th).T @ torque
-        w_dot = (torque_body - ca.cross(w, inertia * w)) / inertia
-        return ca.vertcat(v, acc, euler_rate_inverse(th, lib=ca) @ w, w_dot)
-
     def _box_sx(self, x, feet, centers, rots):
         """Eq. (7) as `Hexapod.box_coords` computes it: leg_rot (R(θ)ᵀ (p − r) − box centre) / half-size."""
-        r_t = _rot_sx(x[6:9]).T
+        r_t = rotation(x[6:9], ca).T
         half = ca.DM(self.robot.box_half)
         rows = []
         for i in range(3):
@@ -379,8 +394,8 @@ class TFM:
         dt = request.duration / self.cfg.n_intervals
         feet = np.asarray(request.stance_feet, float)
         legs = TRIPODS[int(request.stance_tripod)]
-        defect = xs[1:] - xs[:-1] - dt * srbd_rhs_np(robot, xs[:-1], us, feet)
-        body = np.einsum("kba,kjb->kja", _rot_np(xs[:, 6:9]), feet[None] - xs[:, None, 0:3])  # Rᵀ (p − r)
+        defect = xs[1:] - xs[:-1] - dt * srbd_rhs(robot, xs[:-1], us, feet)
+        body = np.einsum("kba,kjb->kja", rotation(xs[:, 6:9]), feet[None] - xs[:, None, 0:3])  # Rᵀ (p − r)
         box = np.einsum("jab,kjb->kja", robot.leg_rot[legs], body - robot.box_center[legs]) / robot.box_half
         ux, uy, uz = us[..., 0], us[..., 1], us[..., 2]
         return float(max(
