@@ -42,7 +42,8 @@ import torch  # noqa: E402
 
 from actors.mdp import PileMDP, State  # noqa: E402
 from common import protocol as P  # noqa: E402
-from common.config import BusConfig, EnvConfig, PolicyConfig, TFMConfig, env_piles, piles_arg, piles_text  # noqa: E402
+from common.cli import add_run_arguments, parser, run_config  # noqa: E402
+from common.config import EnvConfig, RunConfig, piles_text  # noqa: E402
 from common.guard import Refusals  # noqa: E402
 from common.lifecycle import StopFlag  # noqa: E402
 from common.rollout import pack_segment, step_outcome  # noqa: E402
@@ -330,36 +331,17 @@ class _Rates:
         return out
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    b = BusConfig()
-    p = argparse.ArgumentParser(prog="python -m actors.actor", description=__doc__.split("\n\n")[0])
-    p.add_argument("--endpoint", default=b.endpoint, help="router endpoint (default %(default)s)")
-    p.add_argument("--run", default=b.run, help="run name (key prefix hexapod/<run>/)")
+def parse_args(argv=None) -> tuple[RunConfig, argparse.Namespace]:
+    p = parser("python -m actors.actor", __doc__)
     p.add_argument("--id", required=True, help="actor id, unique in the run")
-    p.add_argument("--envs", type=int, default=8, help="environments stepped by this actor")
-    p.add_argument("--env", default="E1", choices=["E1", "E2", "E3", "E4"], help="terrain kind")
-    p.add_argument("--piles", type=piles_arg, default="600", metavar="NP[,NP...]",
-                   help="piles per field; several (400,500,600): each episode draws one")
-    p.add_argument("--feasibility", default="tfm", choices=["tfm", "kinematic"],
-                   help="tfm: endpoint check here, NLP on the worker pool; kinematic: endpoint check only")
-    p.add_argument("--certificate", action=argparse.BooleanOptionalAction, default=TFMConfig().certificate,
-                   help="the TFM's certificate stage before the NLP (default on)")
-    p.add_argument("--actor-certificate", action=argparse.BooleanOptionalAction, default=b.actor_certificate,
-                   help="tfm: run the certificate here and send only what it cannot decide to the pool "
-                        "(default on; off: the endpoint check here, the rest on the workers)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the envs' episodes and of action sampling")
-    p.add_argument("--segment", type=int, default=64, help="frames per env per RolloutBatch")
-    p.add_argument("--max-episode-steps", type=int, default=0, help="episode cap (0: the environment's 300)")
-    p.add_argument("--frames-ahead", type=int, default=0,
-                   help="stop acting after this many steps with one weights version until newer weights arrive "
-                        "(0: never). Frames the learner would drop as too old are then not collected at all")
-    p.add_argument("--metrics-period", type=float, default=b.metrics_period, help="seconds between metrics")
-    p.add_argument("--set", nargs="*", default=[], metavar="policy.FIELD=VALUE",
-                   help="PolicyConfig overrides, as the learner's (ppo.* entries are ignored here)")
+    add_run_arguments(p, train=("env", "feasibility", "certificate", "seed", "max_episode_steps"),
+                      bus=("endpoint", "run", "actor_certificate", "metrics_period"),
+                      actor=("envs", "segment", "frames_ahead"))
     p.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
     a = p.parse_args(argv)
-    P.keys.rollouts(a.run, a.id)  # validate names before building anything
-    return a
+    rc = run_config(a)
+    P.keys.rollouts(rc.bus.run, a.id)  # validate names before building anything
+    return rc, a
 
 
 LATEST_PERIOD = 2.0
@@ -368,40 +350,36 @@ LATEST_PERIOD = 2.0
 
 
 def main(argv=None) -> int:
-    a = parse_args(argv)
+    rc, a = parse_args(argv)
     torch.set_num_threads(1)
     stop = StopFlag()
     from common.bus import open_session
     from common.policy import make_actor
-    from common.config import parse_overrides
     from feasibility_workers.tfm import TFM
 
-    policy_cfg = PolicyConfig(**parse_overrides(a.set)["policy"])
-    over = {"max_steps": a.max_episode_steps} if a.max_episode_steps else {}
-    env_cfg = EnvConfig(kind=a.env, feasibility=a.feasibility, **env_piles(a.piles),
-                        tfm=TFMConfig(certificate=a.certificate), **over)
+    env_cfg, run, aid, ac = rc.env(), rc.bus.run, a.id, rc.actor
     tfm = TFM(env_cfg.robot, env_cfg.tfm)
-    with open_session(a.endpoint, path=a.config) as bus:
-        weights = WeightsFollower(bus, a.run)
+    with open_session(rc.bus.endpoint, path=a.config) as bus:
+        weights = WeightsFollower(bus, run)
         first = weights.first(stop.event)
         if first is None:
             return 0
-        pub = bus.publisher(P.keys.rollouts(a.run, a.id))  # congestion control BLOCK: experience is never dropped
+        pub = bus.publisher(P.keys.rollouts(run, aid))  # congestion control BLOCK: experience is never dropped
         dispatcher = None
-        if a.feasibility == "tfm":
+        if env_cfg.feasibility == "tfm":
             from actors.dispatcher import Dispatcher
 
-            dispatcher = Dispatcher(bus, a.run)
-            feas = PoolFeasibility(dispatcher, functools.partial(tfm.pre_decide, certify=a.actor_certificate))
+            dispatcher = Dispatcher(bus, run, rc.bus)
+            feas = PoolFeasibility(dispatcher, functools.partial(tfm.pre_decide, certify=rc.bus.actor_certificate))
         else:
             feas = LocalFeasibility(tfm.kinematic_check)
-        actor = Actor(env_cfg, a.id, make_actor(policy_cfg), feas, lambda m: ship(bus, a, actor, pub, m), a.envs,
-                      a.segment, seed=a.seed * 1_000_003 + first.version,  # fresh episodes after a resume
-                      frames_ahead=a.frames_ahead)
+        actor = Actor(env_cfg, aid, make_actor(rc.policy()), feas, lambda m: ship(bus, run, actor, pub, m),
+                      ac.envs, ac.segment, seed=rc.train.seed * 1_000_003 + first.version,  # fresh after a resume
+                      frames_ahead=ac.frames_ahead)
         actor.set_weights(first.state, first.learner)
         weights.loaded(first)
-        print(f"[actor {a.id}] {a.envs} envs on {a.env}/{piles_text(a.piles)}, {a.feasibility}; weights v{actor.version}",
-              flush=True)
+        print(f"[actor {aid}] {ac.envs} envs on {env_cfg.kind}/{piles_text(rc.train.piles)}, {env_cfg.feasibility}; "
+              f"weights v{actor.version}", flush=True)
         rates, t_metrics, t_asked = _Rates(), time.monotonic(), time.monotonic()
         while not stop:
             w = weights.newest()  # loaded between inference batches
@@ -419,26 +397,26 @@ def main(argv=None) -> int:
             actor.step()
             # Every period, and at once with the first segment: the learner's first update then sees actor
             # metrics (env steps/s, in-flight requests) even in a run shorter than a period.
-            if time.monotonic() - t_metrics >= a.metrics_period or (seq == 0 and actor.seq > 0):
+            if time.monotonic() - t_metrics >= rc.bus.metrics_period or (seq == 0 and actor.seq > 0):
                 t_metrics = time.monotonic()
-                _publish_metrics(bus, a, actor, feas, rates, weights)
-        _publish_metrics(bus, a, actor, feas, rates, weights)  # the final totals
+                _publish_metrics(bus, run, actor, feas, rates, weights)
+        _publish_metrics(bus, run, actor, feas, rates, weights)  # the final totals
         if dispatcher is not None:
             dispatcher.close()
-    print(f"[actor {a.id}] stopped after {actor.steps} steps, {actor.seq} segments", flush=True)
+    print(f"[actor {aid}] stopped after {actor.steps} steps, {actor.seq} segments", flush=True)
     return 0
 
 
-def ship(bus, a, actor: Actor, pub, msg: P.RolloutBatch) -> None:
+def ship(bus, run: str, actor: Actor, pub, msg: P.RolloutBatch) -> None:
     """Put one segment, after a "ledger" Metrics claiming the frames shipped so far including it (so what the
     actors claim bounds what the learner can have trained on, even for an actor killed right after a put)."""
     actor.shipped += len(msg.policy_version)
     ledger = {"incarnation": actor.incarnation, "frames_shipped": actor.shipped, "env_steps": actor.steps}
-    bus.put(P.keys.metrics(a.run, "ledger", a.id), P.encode(P.Metrics("ledger", a.id, time.time(), ledger)))
+    bus.put(P.keys.metrics(run, "ledger", actor.id), P.encode(P.Metrics("ledger", actor.id, time.time(), ledger)))
     pub.put(P.encode(msg))
 
 
-def _publish_metrics(bus, a, actor: Actor, feas, rates: _Rates, weights: WeightsFollower) -> None:
+def _publish_metrics(bus, run: str, actor: Actor, feas, rates: _Rates, weights: WeightsFollower) -> None:
     st = feas.stats()
     counters = {"env_steps": actor.steps, "episodes": actor.episodes, "segments": actor.seq,
                 "feasibility_requests": st.get("remote", st.get("submitted", 0)), "infer_time": actor.infer_time,
@@ -448,10 +426,10 @@ def _publish_metrics(bus, a, actor: Actor, feas, rates: _Rates, weights: Weights
               **weights.refused.metrics(), **{f"dispatcher_{k}": v for k, v in st.items()}}
     values["infer_share"] = values.pop("infer_time_s")
     try:
-        bus.put(P.keys.metrics(a.run, "actor", a.id), P.encode(P.Metrics("actor", a.id, time.time(), values)),
+        bus.put(P.keys.metrics(run, "actor", actor.id), P.encode(P.Metrics("actor", actor.id, time.time(), values)),
                 block=False)
     except Exception as e:  # metrics are best effort
-        print(f"[actor {a.id}] metrics put failed: {e}", file=sys.stderr, flush=True)
+        print(f"[actor {actor.id}] metrics put failed: {e}", file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":

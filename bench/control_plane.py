@@ -30,7 +30,7 @@ from common.bus import free_endpoint, open_session
 from common.config import BusConfig
 from common.transition import FeasibilityResult, Reason, Stage
 from common.lifecycle import cpu_seconds, stop_requested
-from deploy.cli import parser
+from common.cli import parser
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

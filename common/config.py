@@ -352,6 +352,13 @@ class TrainConfig:
     certificate: bool = True
     """TFMConfig.certificate of the run's TFMs: the certificate stage before the NLP (False: every kinematically
     valid step costs a solve, as before; the verdicts are the same)."""
+    max_policy_lag: int = 2
+    """The distributed learner drops frames acted with weights older than this many versions."""
+
+    @property
+    def piles(self) -> tuple[int, ...]:
+        """The Np values episodes draw from (one: every field has n_piles)."""
+        return self.piles_draw or (self.n_piles,)
 
 
 @dataclass(frozen=True)
@@ -391,6 +398,68 @@ class BusConfig:
     only the requests the certificate could not decide to the pool. False: actors run the endpoint check only
     and every kinematically valid request travels to a worker, which runs the certificate there. Measured with
     bench.pipeline: see the README's runtime table."""
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    """One actor process of a distributed run (actors.actor)."""
+
+    envs: int = 8
+    """Environments stepped by the actor; inference is batched over those waiting for an action."""
+    segment: int = 64
+    """Frames per env per rollout message (RolloutBatch)."""
+    frames_ahead: int = 0
+    """Stop acting after this many steps with one weights version until newer weights arrive (0: never); the
+    launcher sets it so that no actor collects frames the learner would drop as too old."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything the processes of one distributed run must agree on. The launcher (deploy.local) writes it once
+    to <logdir>/<name>/run.json and starts every child with `--run-config` that file (and its `--id`); a process
+    started by hand builds the same from its flags (common.cli), which also override a file's values."""
+
+    train: TrainConfig = field(default_factory=TrainConfig)
+    bus: BusConfig = field(default_factory=BusConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    overrides: tuple[str, ...] = ()
+    """SECTION.FIELD=VALUE overrides of PolicyConfig and PPOConfig (`parse_overrides`), for learner and actors."""
+
+    def env(self) -> "EnvConfig":
+        """The environment of the run's actors, and the TFM its actors and workers build from it (so both decide
+        with one robot and one TFM configuration)."""
+        t = self.train
+        over = {"max_steps": t.max_episode_steps} if t.max_episode_steps else {}
+        return EnvConfig(kind=t.env, feasibility=t.feasibility, tfm=TFMConfig(certificate=t.certificate),
+                         **env_piles(t.piles), **over)
+
+    def policy(self) -> "PolicyConfig":
+        return PolicyConfig(**parse_overrides(self.overrides)["policy"])
+
+    def ppo(self) -> "PPOConfig":
+        t = self.train
+        return PPOConfig(**{"seed": t.seed, "total_frames": t.total_steps, **parse_overrides(self.overrides)["ppo"]})
+
+    def save(self, path: str) -> None:
+        import json
+
+        with open(path, "w") as f:
+            json.dump(dataclasses.asdict(self), f, indent=1)
+
+    @classmethod
+    def load(cls, path: str) -> "RunConfig":
+        """From a `save`d file; a missing or unreadable file, or unknown fields, raise ValueError naming it."""
+        import json
+
+        try:
+            with open(path) as f:
+                d = json.load(f)
+            return cls(train=config_from_dict(TrainConfig, d.get("train", {})),
+                       bus=config_from_dict(BusConfig, d.get("bus", {})),
+                       actor=config_from_dict(ActorConfig, d.get("actor", {})),
+                       overrides=tuple(d.get("overrides", ())))
+        except (OSError, ValueError, TypeError, AttributeError) as e:
+            raise ValueError(f"run config {path}: {e}") from None
 
 
 def config_from_dict(cls, d: dict):

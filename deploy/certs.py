@@ -22,7 +22,7 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
-from deploy.cli import parser
+from common.cli import parser
 
 ROLES = ("learner", "actor", "worker", "monitor", "router")
 ROUTER_CN = "hexapod router"

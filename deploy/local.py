@@ -30,6 +30,7 @@ the frames the actors shipped (their "ledger" Metrics) against the env steps tra
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import queue
@@ -40,7 +41,8 @@ import time
 
 from common import protocol as P
 from common.bus import free_endpoint, router
-from common.config import BusConfig, TrainConfig, piles_arg, piles_text, run_name
+from common.cli import add_run_arguments, parser, run_config
+from common.config import RunConfig, run_name
 from common.guard import Refusals, number
 from deploy.progress import fmt_eta
 from deploy.procs import Child, stop_in_order
@@ -51,96 +53,64 @@ STOP_TIMEOUT = {"actor": 20.0, "learner": 300.0, "worker": 20.0}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    d, b = TrainConfig(), BusConfig()
-    p = argparse.ArgumentParser(prog="python -m deploy.local", description=__doc__.split("\n\n")[0])
+    """The launcher's own flags, and `a.rc`: the RunConfig its children get (endpoint and frames_ahead are set by
+    `run_config_for` once the router listens)."""
+    p = parser("python -m deploy.local", __doc__)
     p.add_argument("--actors", type=int, default=2, help="actor processes")
     p.add_argument("--workers", type=int, default=2, help="feasibility worker processes (tfm only)")
-    p.add_argument("--envs-per-actor", type=int, default=8,
-                   help="envs each actor steps; inference is batched over those waiting (default %(default)s)")
-    p.add_argument("--total-steps", type=int, default=200_000, help="env steps to train on (default %(default)s)")
-    p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"], help="terrain (default %(default)s)")
-    p.add_argument("--piles", type=piles_arg, default=str(d.n_piles), metavar="NP[,NP...]",
-                   help="piles per field, Np; several (400,500,600): each episode draws one (default %(default)s)")
-    p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"],
-                   help="tfm: endpoint check + NLP on the worker pool; kinematic: endpoint check only, no workers")
-    p.add_argument("--certificate", action=argparse.BooleanOptionalAction, default=d.certificate,
-                   help="the TFM's certificate stage before the NLP (default on; off: a solve per valid step)")
-    p.add_argument("--actor-certificate", action=argparse.BooleanOptionalAction, default=b.actor_certificate,
-                   help="actors run the certificate and send only what it cannot decide to the pool (default on; "
-                        "off: the workers run it)")
-    p.add_argument("--logdir", default=d.logdir, help="TensorBoard / checkpoint root (default %(default)s)")
-    p.add_argument("--name", default=d.name, help="run name (default <env>_<feasibility>_<piles>_s<seed>)")
-    p.add_argument("--resume", action="store_true", help="continue from <logdir>/<name>/checkpoint.pt")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of the learner and actors (default %(default)s)")
+    add_run_arguments(p, train=("total_steps", "env", "feasibility", "certificate", "logdir", "name", "resume", "seed",
+                                "frames_per_batch", "max_policy_lag", "plan_every", "checkpoint_every",
+                                "max_episode_steps"),
+                      bus=("actor_certificate",), actor=("envs", "segment"), run_file=False,
+                      flags={"envs": "--envs-per-actor"}, defaults={"total_steps": 200_000})
     p.add_argument("--endpoint", default=None, help="router endpoint to listen on (default: a free loopback port)")
-    p.add_argument("--segment", type=int, default=64, help="frames per env per rollout message")
-    p.add_argument("--frames-per-batch", type=int, default=d.frames_per_batch,
-                   help="env steps per PPO update (default %(default)s)")
-    p.add_argument("--max-policy-lag", type=int, default=2,
-                   help="frames acted with weights older than this many versions are dropped (default %(default)s)")
-    p.add_argument("--plan-every", type=int, default=d.plan_every,
-                   help="updates between TensorBoard plan pictures of the deterministic policy (0: none; "
-                        "default %(default)s)")
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
-                   help="PPO updates between checkpoints (default %(default)s)")
-    p.add_argument("--max-episode-steps", type=int, default=0, help="episode cap (0: the environment's 300)")
-    p.add_argument("--epochs", type=int, default=None, help="override PPOConfig.ppo_epochs")
-    p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
     p.add_argument("--learner-threads", type=int, default=1,
                    help="torch threads of the learner (0: torch's default). Default 1: with actors and workers "
                         "busy on the other cores, 2 OpenMP threads made an update 30x slower on 2 cores")
-    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="PolicyConfig / PPOConfig overrides for the learner and actors, as deploy.serial's")
     p.add_argument("--restarts", type=int, default=RestartPolicy().budget,
                    help="restarts allowed per process within 10 minutes before it is given up (0: none; "
                         "default %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     a = p.parse_args(argv)
-    a.name = a.name or run_name(a.env, a.feasibility, a.piles, a.seed)
-    a.run = re.sub(r"[^A-Za-z0-9_.-]", "_", a.name)
-    a.logdir = os.path.abspath(a.logdir)
     if a.actors < 1:
         p.error("--actors must be at least 1")
+    rc = run_config(a)
+    t = rc.train
+    name = t.name or run_name(t.env, t.feasibility, t.piles, t.seed)
+    a.rc = dataclasses.replace(
+        rc, train=dataclasses.replace(t, name=name, logdir=os.path.abspath(t.logdir)),
+        bus=dataclasses.replace(rc.bus, run=re.sub(r"[^A-Za-z0-9_.-]", "_", name)))
+    a.run_dir = os.path.join(a.rc.train.logdir, name)
     return a
 
 
-def frames_ahead(a: argparse.Namespace) -> int:
-    """Steps an actor takes with one weights version before it waits for the next: enough for the actors left
-    after one dies to fill a batch, plus what its envs may hold in unfinished segments. An actor then never runs
-    far ahead of a learner slower than the envs (the learner would drop those frames as too old)."""
-    return -(-a.frames_per_batch // max(1, a.actors - 1)) + a.envs_per_actor * a.segment
+def run_config_for(a: argparse.Namespace, endpoint: str) -> RunConfig:
+    """`a.rc` with the router's endpoint and the actors' frames_ahead: enough steps with one weights version for
+    the actors left after one dies to fill a batch, plus what its envs may hold in unfinished segments. An actor
+    then never runs far ahead of a learner slower than the envs (the learner would drop those frames as too
+    old)."""
+    ac = a.rc.actor
+    ahead = -(-a.rc.train.frames_per_batch // max(1, a.actors - 1)) + ac.envs * ac.segment
+    return dataclasses.replace(a.rc, bus=dataclasses.replace(a.rc.bus, endpoint=endpoint),
+                               actor=dataclasses.replace(ac, frames_ahead=ahead))
 
 
-def make_children(a: argparse.Namespace, endpoint: str) -> list[Child]:
-    run_dir = os.path.join(a.logdir, a.name)
-    logs = os.path.join(run_dir, "logs")
-    common = ["--endpoint", endpoint, "--run", a.run]
-    env = ["--env", a.env, "--piles", piles_text(a.piles), "--feasibility", a.feasibility]
-    cert = [] if a.certificate else ["--no-certificate"]
-    learner = ["learner.learner", *common, *env, "--total-steps", str(a.total_steps), "--logdir", a.logdir,
-               "--name", a.name, "--seed", str(a.seed), "--frames-per-batch", str(a.frames_per_batch),
-               "--max-policy-lag", str(a.max_policy_lag), "--checkpoint-every", str(a.checkpoint_every), "--plan-every", str(a.plan_every),
-               "--threads", str(a.learner_threads)]
-    learner += ["--resume"] * a.resume
-    over = ["--set", *a.set] if a.set else []
-    learner += over
-    for flag, v in (("--epochs", a.epochs), ("--mini-batch", a.mini_batch)):
-        learner += [flag, str(v)] if v else []
-    out = [Child("learner", "learner", learner, os.path.join(logs, "learner.log"))]
+def make_children(a: argparse.Namespace, run_file: str) -> list[Child]:
+    """The learner and the actors and workers of `a`, each started with the run's RunConfig file and its id."""
+    logs = os.path.join(a.run_dir, "logs")
+    seed = a.rc.train.seed
+    out = [Child("learner", "learner", ["learner.learner", "--run-config", run_file, "--threads", str(a.learner_threads)],
+                 os.path.join(logs, "learner.log"))]
     for i in range(a.actors):
-        cmd = ["actors.actor", *common, *env, "--id", f"a{i}", "--envs", str(a.envs_per_actor),
-               "--seed", str(a.seed * 1000 + i), "--segment", str(a.segment),
-               "--max-episode-steps", str(a.max_episode_steps), "--frames-ahead", str(frames_ahead(a)), *cert, *over]
-        cmd += [] if a.actor_certificate else ["--no-actor-certificate"]
+        cmd = ["actors.actor", "--run-config", run_file, "--id", f"a{i}", "--seed", str(seed * 1000 + i)]
         out.append(Child(f"actor a{i}", "actor", cmd, os.path.join(logs, f"actor_a{i}.log")))
-    out += [worker_child(a, endpoint, i) for i in range(a.workers if a.feasibility == "tfm" else 0)]
+    out += [worker_child(a, run_file, i) for i in range(a.workers if a.rc.train.feasibility == "tfm" else 0)]
     return out
 
 
-def worker_child(a: argparse.Namespace, endpoint: str, i: int) -> Child:
-    cmd = ["feasibility_workers.worker", "--endpoint", endpoint, "--run", a.run, "--id", f"w{i}"]
-    cmd += [] if a.certificate else ["--no-certificate"]
-    return Child(f"worker w{i}", "worker", cmd, os.path.join(a.logdir, a.name, "logs", f"worker_w{i}.log"))
+def worker_child(a: argparse.Namespace, run_file: str, i: int) -> Child:
+    cmd = ["feasibility_workers.worker", "--run-config", run_file, "--id", f"w{i}"]
+    return Child(f"worker w{i}", "worker", cmd, os.path.join(a.run_dir, "logs", f"worker_w{i}.log"))
 
 
 class Monitor:
@@ -216,10 +186,10 @@ def progress_line(a, mon: Monitor, children: list[Child]) -> str:
     m, nan = mon.learner, float("nan")
     steps = int(number(m, "env_steps"))
     rate = number(m, "train_steps_s") or number(m, "env_steps_s")
-    eta = (a.total_steps - steps) / rate if rate else float("inf")
+    eta = (a.rc.train.total_steps - steps) / rate if rate else float("inf")
     pool = (f"workers {sum(c.alive for c in children if c.role == 'worker')} busy {mon.worker_busy():.2f}"
-            if a.feasibility == "tfm" else "kinematic (no workers)")
-    return (f"[local] upd {int(number(m, 'updates')):4d} | steps {steps}/{a.total_steps} | "
+            if a.rc.train.feasibility == "tfm" else "kinematic (no workers)")
+    return (f"[local] upd {int(number(m, 'updates')):4d} | steps {steps}/{a.rc.train.total_steps} | "
             f"env {number(m, 'env_steps_s'):.0f}/s train {number(m, 'train_steps_s'):.0f}/s | "
             f"succ {number(m, 'success_rate', nan):.2f} rew {number(m, 'episode_reward', nan):.1f} "
             f"({int(number(m, 'episodes'))} ep) | {pool} | lag {number(m, 'policy_lag_mean', nan):.2f} | "
@@ -266,10 +236,10 @@ def supervise(a, children: list[Child], mon: Monitor, sig: _Signals, window: dic
                 print(f"[local] restarted {c.name} (pid {c.pid}; {sup.restarts()[c.name]} restarts)", flush=True)
             else:
                 print(f"[local] {c.name}: {event}", flush=True)
-            _put_restarts(hub, a.run, sup)
+            _put_restarts(hub, a.rc.bus.run, sup)
         if time.monotonic() - shown.get("restarts_put", 0.0) > 3.0 and any(sup.restarts_by_role().values()):
             shown["restarts_put"] = time.monotonic()  # again now and then: a restarted learner missed them
-            _put_restarts(hub, a.run, sup)
+            _put_restarts(hub, a.rc.bus.run, sup)
         _rescale(a, mon, children, sup)
         if not sup.pending("learner"):
             return 1, f"learner given up after {sup.restarts()[learner.name]} restarts", sup
@@ -290,14 +260,14 @@ def _rescale(a, mon: Monitor, children: list[Child], sup: Supervisor) -> None:
     if ask is None:
         return
     active = sup.active("worker")
-    if a.feasibility != "tfm" or not 1 <= ask.workers <= MAX_WORKERS:
-        print(f"[local] refused {ask.sender}'s request for {ask.workers} workers: a {a.feasibility} run takes "
-              + (f"1 to {MAX_WORKERS}" if a.feasibility == "tfm" else "none"), flush=True)
+    if a.rc.train.feasibility != "tfm" or not 1 <= ask.workers <= MAX_WORKERS:
+        print(f"[local] refused {ask.sender}'s request for {ask.workers} workers: a {a.rc.train.feasibility} run takes "
+              + (f"1 to {MAX_WORKERS}" if a.rc.train.feasibility == "tfm" else "none"), flush=True)
         return
     print(f"[local] {ask.sender} asks for {ask.workers} workers (now {len(active)})", flush=True)
     n = max((int(c.name.rsplit("w", 1)[1]) for c in children if c.role == "worker"), default=-1) + 1
     for i in range(n, n + ask.workers - len(active)):
-        c = worker_child(a, a.endpoint, i)
+        c = worker_child(a, a.run_file, i)
         try:
             c.start()
         except OSError as e:
@@ -341,19 +311,21 @@ def _cpu(children: list[Child]) -> dict[str, float]:
 
 def main(argv=None) -> int:
     a = parse_args(argv)
-    run_dir = os.path.join(a.logdir, a.name)
+    run_dir = a.run_dir
     os.makedirs(run_dir, exist_ok=True)
     endpoint = a.endpoint = a.endpoint or free_endpoint()
+    a.run_file = os.path.join(run_dir, "run.json")
+    run_config_for(a, endpoint).save(a.run_file)  # what every child reads (`--run-config`)
     sig = _Signals()
     t_start, window = time.monotonic(), {}
     with router(endpoint) as hub:
-        mon = Monitor(hub, a.run)
-        children = make_children(a, endpoint)
-        print(f"[local] router on {endpoint}, run {a.run!r}; logs in {os.path.join(run_dir, 'logs')}", flush=True)
-        if a.feasibility == "kinematic":
+        mon = Monitor(hub, a.rc.bus.run)
+        children = make_children(a, a.run_file)
+        print(f"[local] router on {endpoint}, run {a.rc.bus.run!r}; logs in {os.path.join(run_dir, 'logs')}", flush=True)
+        if a.rc.train.feasibility == "kinematic":
             print("[local] feasibility kinematic: the actors check endpoint kinematics themselves, no workers",
                   flush=True)
-        print(f"[local] TensorBoard: tensorboard --logdir {a.logdir}", flush=True)
+        print(f"[local] TensorBoard: tensorboard --logdir {a.rc.train.logdir}", flush=True)
         try:
             for c in sorted(children, key=lambda c: c.role != "worker"):  # workers first: slowest to build
                 try:
@@ -385,8 +357,8 @@ def main(argv=None) -> int:
 def _summary(a, endpoint, children, mon: Monitor, window, end, code, reason, wall, sup: Supervisor) -> dict:
     cpu_total = _cpu(children)
     restarts = sup.restarts()
-    out = {"name": a.name, "run": a.run, "endpoint": endpoint, "exit_code": code, "reason": reason, "wall_s": wall,
-           "feasibility": a.feasibility, "actors": a.actors, "workers": sum(c.role == "worker" for c in children),
+    out = {"name": a.rc.train.name, "run": a.rc.bus.run, "endpoint": endpoint, "exit_code": code, "reason": reason, "wall_s": wall,
+           "feasibility": a.rc.train.feasibility, "actors": a.actors, "workers": sum(c.role == "worker" for c in children),
            "children": {c.name: {"role": c.role, "pid": c.pid, "pids": c.pids, "exit_code": c.returncode,
                                  "cpu_s": c.cpu_s, "restarts": restarts[c.name]} for c in children},
            "restarts": sup.restarts_by_role(), "given_up": sup.given_up(), "ledger": mon.ledger(),

@@ -21,7 +21,7 @@ from typing import Any
 
 from common.bus import DEPLOY, ROUTER_CONFIG, open_session
 from common.lifecycle import stop_requested
-from deploy.cli import parser
+from common.cli import parser
 
 SECURE_CONFIG = DEPLOY / "zenoh_router_secure.json5"
 ROUTER_USER = "router"

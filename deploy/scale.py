@@ -17,7 +17,7 @@ import time
 from common import protocol as P
 from common.bus import open_session
 from common.config import BusConfig
-from deploy.cli import parser
+from common.cli import parser
 
 
 def main(argv: list[str] | None = None) -> int:

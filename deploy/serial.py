@@ -19,8 +19,8 @@ from common.threads import learner_threads  # noqa: E402
 learner_threads()  # before numpy and torch load (see common/threads.py)
 
 import argparse
+import dataclasses
 import functools
-import json
 import signal
 import sys
 import time
@@ -28,85 +28,43 @@ from dataclasses import asdict
 
 import torch
 
-from common.config import (PolicyConfig, PPOConfig, TFMConfig, TrainConfig, env_piles, parse_overrides, piles_arg,
-                           run_name)
-from learner.metrics import RunningEpisodes, batch_stats, episode_records, write_scalars
+from common.cli import add_run_arguments, parser, run_config
+from common.config import RunConfig, run_name
 from deploy.progress import fmt_eta
+from learner.metrics import RunningEpisodes, batch_stats, episode_records, write_scalars
 from learner.plan_view import PlanView, log_plan
-from learner.ppo import PPOLearner, count_fields
+from learner.ppo import count_fields, open_run
 
 
-def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
-    d = TrainConfig()
-    p = argparse.ArgumentParser(prog="python -m deploy.serial", description=__doc__.split("\n\n")[0])
-    p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"], help="terrain (default %(default)s)")
-    p.add_argument("--piles", type=piles_arg, default=str(d.n_piles), metavar="NP[,NP...]",
-                   help="piles per field, Np; several (400,500,600): each episode draws one (default %(default)s)")
-    p.add_argument("--total-steps", type=int, default=d.total_steps, help="env steps to train on (default %(default)s)")
-    p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"],
-                   help="tfm: endpoint check + NLP in process; kinematic: endpoint check only (default %(default)s)")
-    p.add_argument("--logdir", default=d.logdir, help="TensorBoard / checkpoint root (default %(default)s)")
-    p.add_argument("--name", default=d.name,
-                   help="run directory under --logdir (default <env>_<feasibility>_<piles>_s<seed>)")
-    p.add_argument("--resume", action="store_true", help="continue from <logdir>/<name>/checkpoint.pt")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of the envs and PPO (default %(default)s)")
-    p.add_argument("--num-envs", type=int, default=d.num_envs, help="envs stepped in parallel (default %(default)s)")
-    p.add_argument("--frames-per-batch", type=int, default=d.frames_per_batch,
-                   help="env steps per PPO update, a multiple of --num-envs (default %(default)s)")
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
-                   help="PPO updates between checkpoints (default %(default)s)")
-    p.add_argument("--plan-every", type=int, default=d.plan_every,
-                   help="updates between TensorBoard plan pictures of the deterministic policy (0: none; "
-                        "default %(default)s)")
-    p.add_argument("--max-episode-steps", type=int, default=d.max_episode_steps,
-                   help="episode cap (0: the environment's default, 300)")
-    p.add_argument("--parallel", action="store_true", help="step the environments in worker processes")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
-    p.add_argument("--epochs", type=int, default=None, help="override PPOConfig.ppo_epochs")
-    p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
+def parse_args(argv=None) -> tuple[RunConfig, argparse.Namespace]:
+    p = parser("python -m deploy.serial", __doc__)
+    add_run_arguments(p, train=("env", "total_steps", "feasibility", "logdir", "name", "resume", "seed", "num_envs",
+                                "frames_per_batch", "checkpoint_every", "plan_every", "max_episode_steps",
+                                "certificate"), run_file=False)
     p.add_argument("--lr", type=float, default=None, help="override PPOConfig.lr")
     p.add_argument("--entropy-coeff", type=float, default=None, help="override PPOConfig.entropy_coeff")
-    p.add_argument("--certificate", action=argparse.BooleanOptionalAction, default=d.certificate,
-                   help="the TFM's certificate stage before the NLP (default on; off: a solve per valid step)")
-    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="override PolicyConfig / PPOConfig fields, e.g. policy.init_log_std=-0.5 ppo.gamma=0.98")
+    p.add_argument("--parallel", action="store_true", help="step the environments in worker processes")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     a = p.parse_args(argv)
-    if a.frames_per_batch % a.num_envs:
+    a.set = a.set + [f"ppo.{k}={v}" for k, v in (("lr", a.lr), ("entropy_coeff", a.entropy_coeff)) if v is not None]
+    rc = run_config(a)
+    t = rc.train
+    if t.frames_per_batch % t.num_envs:
         p.error("--frames-per-batch must be a multiple of --num-envs")
-    cfg = TrainConfig(
-        env=a.env,
-        n_piles=max(a.piles),
-        piles_draw=env_piles(a.piles)["piles_draw"],
-        feasibility=a.feasibility,
-        total_steps=a.total_steps,
-        num_envs=a.num_envs,
-        frames_per_batch=a.frames_per_batch,
-        checkpoint_every=a.checkpoint_every,
-        plan_every=a.plan_every,
-        logdir=a.logdir,
-        name=a.name or run_name(a.env, a.feasibility, a.piles, a.seed),
-        seed=a.seed,
-        resume=a.resume,
-        max_episode_steps=a.max_episode_steps,
-        certificate=a.certificate,
-    )
-    return cfg, a
+    rc = dataclasses.replace(rc, train=dataclasses.replace(t, name=t.name or run_name(t.env, t.feasibility, t.piles,
+                                                                                        t.seed)))
+    return rc, a
 
 
-def make_envs(cfg: TrainConfig, seed: int, parallel: bool = False):
+def make_envs(rc: RunConfig, seed: int, parallel: bool = False):
     """`num_envs` PileEnvs (batch [num_envs]) with episode reward and step counters."""
     from torchrl.envs import ParallelEnv, RewardSum, SerialEnv, StepCounter, TransformedEnv
 
-    from actors.env import make_env
+    from actors.env import PileEnv
 
-    over = {"max_steps": cfg.max_episode_steps} if cfg.max_episode_steps else {}
-    over["tfm"] = TFMConfig(certificate=cfg.certificate)
-    fns = [
-        functools.partial(make_env, cfg.env, seed=seed * 7919 + i, feasibility=cfg.feasibility,
-                          **env_piles(cfg.piles_draw or cfg.n_piles), **over)
-        for i in range(cfg.num_envs)
-    ]
+    cfg = rc.train
+    fns = [functools.partial(PileEnv, rc.env(), seed=seed * 7919 + i) for i in range(cfg.num_envs)]
     if parallel:
         base = ParallelEnv(cfg.num_envs, fns, mp_start_method="spawn")
     else:
@@ -139,37 +97,18 @@ class _Interrupt:
         print("\n[serial] Ctrl-C: stopping after this update (again to abort)", file=sys.stderr, flush=True)
 
 
-def run(cfg: TrainConfig, args: argparse.Namespace | None = None) -> dict:
+def run(rc: RunConfig, args: argparse.Namespace | None = None) -> dict:
     """Train; returns the last logged scalars."""
     from torch.utils.tensorboard import SummaryWriter
     from torchrl.collectors import Collector
 
-    args = args or argparse.Namespace(parallel=False, threads=0, epochs=None, mini_batch=None, lr=None,
-                                      entropy_coeff=None, quiet=False, set=[])
+    args = args or argparse.Namespace(parallel=False, threads=0, quiet=False)
     if args.threads:
         torch.set_num_threads(args.threads)
+    cfg = rc.train
     run_dir = os.path.join(cfg.logdir, cfg.name)
-    os.makedirs(run_dir, exist_ok=True)
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
-
-    over = parse_overrides(getattr(args, "set", []) or [])
-    ppo_kw = {"seed": cfg.seed, "total_frames": cfg.total_steps, **over["ppo"]}
-    for k, v in (("ppo_epochs", args.epochs), ("mini_batch_size", args.mini_batch), ("lr", args.lr),
-                 ("entropy_coeff", args.entropy_coeff)):
-        if v is not None:
-            ppo_kw[k] = v
-    learner = PPOLearner(PolicyConfig(**over["policy"]), PPOConfig(**ppo_kw))
-    counters = {"env_steps": 0, "episodes": 0, "wall": 0.0, "run": 0}
-    if cfg.resume and not os.path.exists(ckpt_path):
-        print(f"[serial] --resume: no {ckpt_path}, starting a new run", flush=True)
-    if cfg.resume and os.path.exists(ckpt_path):
-        counters.update(learner.load(ckpt_path).get("counters", {}))
-        counters["run"] = int(counters["run"]) + 1
-        print(f"[serial] resumed {ckpt_path}: update {learner.updates}, {counters['env_steps']} env steps",
-              flush=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({"train": asdict(cfg), "policy": asdict(learner.policy_cfg), "ppo": asdict(learner.cfg)}, f,
-                  indent=1)
+    learner, counters = open_run(rc, run_dir, "serial")
 
     remaining = cfg.total_steps - int(counters["env_steps"])
     if remaining <= 0:
@@ -177,7 +116,7 @@ def run(cfg: TrainConfig, args: argparse.Namespace | None = None) -> dict:
         return {}
     remaining = -(-remaining // cfg.frames_per_batch) * cfg.frames_per_batch
     # fresh episodes on every (re)start: the run index enters the environments' seed
-    env = make_envs(cfg, seed=cfg.seed + 1000 * int(counters["run"]), parallel=args.parallel)
+    env = make_envs(rc, seed=cfg.seed + 1000 * int(counters["run"]), parallel=args.parallel)
     collector = Collector(
         env,
         learner.actor,
@@ -252,8 +191,8 @@ def run(cfg: TrainConfig, args: argparse.Namespace | None = None) -> dict:
 
 
 def main(argv=None) -> int:
-    cfg, args = parse_args(argv)
-    run(cfg, args)
+    rc, args = parse_args(argv)
+    run(rc, args)
     return 0
 
 

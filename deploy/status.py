@@ -23,7 +23,7 @@ from common.bus import open_session
 from common.config import BusConfig
 from common.guard import Refusals, number
 from deploy.progress import fmt_eta
-from deploy.cli import parser
+from common.cli import parser
 
 
 class StatusView:

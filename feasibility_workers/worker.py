@@ -24,7 +24,6 @@ from common.threads import one_thread  # noqa: E402
 
 one_thread()  # before numpy (and CasADi's BLAS) is imported: one core per worker process
 
-import argparse  # noqa: E402
 import queue  # noqa: E402
 from common.lifecycle import stop_requested  # noqa: E402
 import sys  # noqa: E402
@@ -39,7 +38,8 @@ from zenoh.handlers import Callback  # noqa: E402
 from common import protocol as P  # noqa: E402
 from common.bus import Bus, open_session  # noqa: E402
 from common.codec import unpackb  # noqa: E402
-from common.config import BusConfig, TFMConfig  # noqa: E402
+from common.cli import add_run_arguments, parser, run_config  # noqa: E402
+from common.config import BusConfig  # noqa: E402
 from common.guard import Refusals  # noqa: E402
 
 
@@ -293,26 +293,23 @@ def _peek_request_id(payload: bytes):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m feasibility_workers.worker",
-                                 description="Serve transition feasibility requests over Zenoh.")
-    d = BusConfig()
-    ap.add_argument("--endpoint", default=d.endpoint, help="router endpoint to connect to (default %(default)s)")
-    ap.add_argument("--run", default=d.run, help="run name (key prefix hexapod/<run>/)")
+    ap = parser("python -m feasibility_workers.worker", "Serve transition feasibility requests over Zenoh.")
     ap.add_argument("--id", required=True, help="worker id, unique in the run (letters, digits, _ . -)")
     ap.add_argument("--mode", default="fast", choices=("fast", "reference"), help="TFM mode")
-    ap.add_argument("--certificate", action=argparse.BooleanOptionalAction, default=TFMConfig().certificate,
-                    help="certificate stage before the NLP (fast mode; default on)")
-    ap.add_argument("--queue", type=int, default=d.worker_queue, help="queued requests before answering busy")
-    ap.add_argument("--metrics-period", type=float, default=d.metrics_period, help="seconds between metrics")
+    add_run_arguments(ap, train=("certificate",), bus=("endpoint", "run", "worker_queue", "metrics_period"),
+                      piles=False, overrides=False, flags={"worker_queue": "--queue"})
     ap.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
     args = ap.parse_args(argv)
-    P.keys.worker(args.run, args.id)  # validate names before building anything
+    rc = run_config(args)
+    P.keys.worker(rc.bus.run, args.id)  # validate names before building anything
 
     from feasibility_workers.tfm import TFM
 
-    tfm = TFM(tfm_cfg=TFMConfig(certificate=args.certificate), mode=args.mode)
-    with open_session(args.endpoint, path=args.config) as bus:
-        worker = Worker(bus, args.run, args.id, tfm=tfm, queue_size=args.queue, metrics_period=args.metrics_period)
+    env = rc.env()  # the robot and TFM settings the run's actors use for their stages before the NLP
+    tfm = TFM(env.robot, env.tfm, mode=args.mode)
+    with open_session(rc.bus.endpoint, path=args.config) as bus:
+        worker = Worker(bus, rc.bus.run, args.id, tfm=tfm, queue_size=rc.bus.worker_queue,
+                        metrics_period=rc.bus.metrics_period)
         stop_requested(worker.request_stop)
         worker.declare()
         print(f"worker {args.id} ready on {worker.key} (TFM built in {tfm.build_s:.2f} s)", flush=True)

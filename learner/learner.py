@@ -40,7 +40,7 @@ from common.threads import learner_threads  # noqa: E402
 learner_threads()  # before torch loads (see common/threads.py)
 
 import argparse  # noqa: E402
-import json  # noqa: E402
+import dataclasses  # noqa: E402
 import math  # noqa: E402
 import queue
 import sys
@@ -51,7 +51,8 @@ from dataclasses import asdict
 import torch
 
 from common import protocol as P
-from common.config import BusConfig, PolicyConfig, PPOConfig, TrainConfig, env_piles, piles_arg, run_name
+from common.cli import add_run_arguments, parser, run_config
+from common.config import RunConfig, run_name
 from common.guard import Refusals, finite, number
 from common.lifecycle import StopFlag
 from learner.plan_view import PlanView, log_plan
@@ -315,46 +316,20 @@ class WeightsServer:
 
 
 # ----- the process ------------------------------------------------------------------------------------------------
-def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
-    d, b = TrainConfig(), BusConfig()
-    p = argparse.ArgumentParser(prog="python -m learner.learner", description=__doc__.split("\n\n")[0])
-    p.add_argument("--endpoint", default=b.endpoint, help="router endpoint (default %(default)s)")
-    p.add_argument("--run", default=b.run, help="run name (key prefix hexapod/<run>/)")
-    p.add_argument("--env", default=d.env, choices=["E1", "E2", "E3", "E4"],
-                   help="terrain the actors step (recorded in config.json; default %(default)s)")
-    p.add_argument("--piles", type=piles_arg, default=str(d.n_piles), metavar="NP[,NP...]",
-                   help="piles per field, Np; several (400,500,600): each episode draws one (default %(default)s)")
-    p.add_argument("--feasibility", default=d.feasibility, choices=["tfm", "kinematic"],
-                   help="how the actors decide transitions (recorded; default %(default)s)")
-    p.add_argument("--total-steps", type=int, default=d.total_steps,
-                   help="env steps to train on, then exit 0 (default %(default)s)")
-    p.add_argument("--logdir", default=d.logdir, help="TensorBoard / checkpoint root (default %(default)s)")
-    p.add_argument("--name", default=d.name, help="run directory under --logdir (default <env>_<feasibility>_<piles>_s<seed>)")
-    p.add_argument("--resume", action="store_true", help="continue from <logdir>/<name>/checkpoint.pt")
-    p.add_argument("--seed", type=int, default=d.seed, help="PPO seed (default %(default)s)")
-    p.add_argument("--frames-per-batch", type=int, default=d.frames_per_batch,
-                   help="env steps per PPO update (default %(default)s)")
-    p.add_argument("--max-policy-lag", type=int, default=2,
-                   help="drop segments acted with weights more than this many versions old")
-    p.add_argument("--plan-every", type=int, default=d.plan_every,
-                   help="updates between TensorBoard plan pictures of the deterministic policy (0: none; "
-                        "default %(default)s)")
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
-                   help="PPO updates between checkpoints (default %(default)s)")
+def parse_args(argv=None) -> tuple[RunConfig, argparse.Namespace]:
+    p = parser("python -m learner.learner", __doc__)
+    add_run_arguments(p, train=("env", "feasibility", "total_steps", "logdir", "name", "resume", "seed",
+                                "frames_per_batch", "max_policy_lag", "plan_every", "checkpoint_every"),
+                      bus=("endpoint", "run", "metrics_period"))
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
-    p.add_argument("--epochs", type=int, default=None, help="override PPOConfig.ppo_epochs")
-    p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
-    p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="PolicyConfig / PPOConfig overrides as deploy.serial's, e.g. policy.init_log_std=-1.6")
-    p.add_argument("--metrics-period", type=float, default=b.metrics_period,
-                   help="seconds between the learner's Metrics puts (default %(default)s)")
     p.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
     a = p.parse_args(argv)
-    P.keys.rollouts(a.run)
-    cfg = TrainConfig(env=a.env, n_piles=max(a.piles), piles_draw=env_piles(a.piles)["piles_draw"], feasibility=a.feasibility, total_steps=a.total_steps,
-                      frames_per_batch=a.frames_per_batch, checkpoint_every=a.checkpoint_every, plan_every=a.plan_every, logdir=a.logdir,
-                      name=a.name or run_name(a.env, a.feasibility, a.piles, a.seed), seed=a.seed, resume=a.resume)
-    return cfg, a
+    rc = run_config(a)
+    t = rc.train
+    rc = dataclasses.replace(rc, train=dataclasses.replace(t, name=t.name or run_name(t.env, t.feasibility, t.piles,
+                                                                                        t.seed)))
+    P.keys.rollouts(rc.bus.run)
+    return rc, a
 
 
 class SteadyClock:
@@ -378,45 +353,29 @@ class SteadyClock:
 class LearnerProcess:
     """The learner's state and bus entities; `loop` is the main loop."""
 
-    def __init__(self, cfg: TrainConfig, a: argparse.Namespace, bus):
+    def __init__(self, rc: RunConfig, a: argparse.Namespace, bus):
         from torch.utils.tensorboard import SummaryWriter
         from zenoh.handlers import Callback
 
-        from common.config import parse_overrides
         from learner.metrics import RunningEpisodes
-        from learner.ppo import PPOLearner
+        from learner.ppo import open_run
 
-        self.cfg, self.a, self.bus = cfg, a, bus
+        cfg = rc.train
+        self.rc, self.cfg, self.run, self.bus = rc, cfg, rc.bus.run, bus
         self.run_dir = os.path.join(cfg.logdir, cfg.name)
-        os.makedirs(self.run_dir, exist_ok=True)
         self.ckpt_path = os.path.join(self.run_dir, "checkpoint.pt")
-        over = parse_overrides(a.set)
-        ppo_kw = {"seed": cfg.seed, "total_frames": cfg.total_steps, **over["ppo"]}
-        ppo_kw.update({k: v for k, v in (("ppo_epochs", a.epochs), ("mini_batch_size", a.mini_batch)) if v})
-        self.learner = PPOLearner(PolicyConfig(**over["policy"]), PPOConfig(**ppo_kw))
-        self.counters = {"env_steps": 0, "episodes": 0, "wall": 0.0, "run": 0}
-        if cfg.resume and os.path.exists(self.ckpt_path):
-            self.counters.update(self.learner.load(self.ckpt_path).get("counters", {}))
-            self.counters["run"] = int(self.counters["run"]) + 1
-            print(f"[learner] resumed {self.ckpt_path}: update {self.learner.updates}, "
-                  f"{self.counters['env_steps']} env steps", flush=True)
-        with open(os.path.join(self.run_dir, "config.json"), "w") as f:
-            json.dump({"train": asdict(cfg), "policy": asdict(self.learner.policy_cfg),
-                       "ppo": asdict(self.learner.cfg),
-                       "distributed": {"run": a.run, "max_policy_lag": a.max_policy_lag}}, f, indent=1)
+        self.learner, self.counters = open_run(rc, self.run_dir, "learner")
         from common.rollout import segment_layout
-        from common.config import EnvConfig
 
         self.incarnation = int.from_bytes(os.urandom(6), "little")
         """Random per learner process, sent with the weights: segments acted for another one are stale."""
         self.refused = Refusals("learner")
-        layout = segment_layout(EnvConfig(kind=cfg.env, feasibility=cfg.feasibility,
-                                          **env_piles(cfg.piles_draw or (cfg.n_piles,))))
+        layout = segment_layout(rc.env())
         self.inbox = Inbox(layout, self.incarnation, self.refused)
         self.tele = Telemetry(self.refused)
         self.save_failures = 0
         """Checkpoint writes that failed (disk full, ...): logged, retried after the next update, never fatal."""
-        self.buffer = SegmentBuffer(cfg.frames_per_batch, a.max_policy_lag)
+        self.buffer = SegmentBuffer(cfg.frames_per_batch, cfg.max_policy_lag)
         self.episodes, self.clock = RunningEpisodes(100), SteadyClock()
         # a resumed learner drops the events its predecessor logged after this checkpoint (it trains them again)
         self.writer = SummaryWriter(self.run_dir, purge_step=int(self.counters["env_steps"]) + 1 if cfg.resume
@@ -425,10 +384,10 @@ class LearnerProcess:
         self.t0, self.wall0 = time.monotonic(), float(self.counters["wall"])
         self.t_metrics, self.last_lag = 0.0, float("nan")
         # subscribers before the weights queryable: an actor that got weights finds the learner listening
-        bus.subscriber(P.keys.rollouts(a.run), Callback(self.inbox.on_sample))
-        bus.subscriber(P.keys.metrics(a.run), Callback(self.tele.on_metrics))
-        bus.liveliness_subscriber(P.keys.workers_liveliness(a.run), Callback(self.tele.on_liveliness))
-        self.weights = WeightsServer(bus, a.run, self.incarnation)
+        bus.subscriber(P.keys.rollouts(self.run), Callback(self.inbox.on_sample))
+        bus.subscriber(P.keys.metrics(self.run), Callback(self.tele.on_metrics))
+        bus.liveliness_subscriber(P.keys.workers_liveliness(self.run), Callback(self.tele.on_liveliness))
+        self.weights = WeightsServer(bus, self.run, self.incarnation)
         self.weights.publish(self.learner.export_weights(), self.learner.version)
 
     @property
@@ -446,7 +405,7 @@ class LearnerProcess:
             if segs:
                 self.train(segs)
                 self.t_metrics = 0.0  # report the new update at once
-            if time.monotonic() - self.t_metrics >= self.a.metrics_period:
+            if time.monotonic() - self.t_metrics >= self.rc.bus.metrics_period:
                 self.t_metrics = time.monotonic()
                 self.publish_metrics()
         return "done" if self.done else "stopped"
@@ -502,7 +461,7 @@ class LearnerProcess:
     def status(self, state: str) -> None:
         detail = {"env_steps": int(self.counters["env_steps"]), "updates": self.learner.updates,
                   **self.clock.rates()}
-        self.bus.put(P.keys.status(self.a.run, "learner", LEARNER_ID),
+        self.bus.put(P.keys.status(self.run, "learner", LEARNER_ID),
                      P.encode(P.Status("learner", LEARNER_ID, time.time(), state, detail)))
 
     def publish_metrics(self) -> None:
@@ -518,7 +477,7 @@ class LearnerProcess:
              "policy_lag_mean": self.last_lag, "stale": ib.stale, "learner": self.incarnation,
              "checkpoint_failures": self.save_failures, **self.refused.metrics(), **self.clock.rates()}
         v = {k: (None if isinstance(x, float) and not math.isfinite(x) else x) for k, x in v.items()}
-        self.bus.put(P.keys.metrics(self.a.run, "learner", LEARNER_ID),
+        self.bus.put(P.keys.metrics(self.run, "learner", LEARNER_ID),
                      P.encode(P.Metrics("learner", LEARNER_ID, time.time(), v)), block=False)
 
     def close(self, final: str) -> None:
@@ -533,15 +492,15 @@ class LearnerProcess:
         self.status(final)
 
 
-def run(cfg: TrainConfig, a: argparse.Namespace) -> int:
+def run(rc: RunConfig, a: argparse.Namespace) -> int:
     from common.bus import open_session
 
     stop = StopFlag()
     if a.threads:
         torch.set_num_threads(a.threads)
-    with open_session(a.endpoint, path=a.config) as bus:
-        proc = LearnerProcess(cfg, a, bus)
-        print(f"[learner] ready: {a.run} on {a.endpoint}, v{proc.learner.version}, logging to {proc.run_dir}",
+    with open_session(rc.bus.endpoint, path=a.config) as bus:
+        proc = LearnerProcess(rc, a, bus)
+        print(f"[learner] ready: {rc.bus.run} on {rc.bus.endpoint}, v{proc.learner.version}, logging to {proc.run_dir}",
               flush=True)
         final = "stopped"
         try:

@@ -265,6 +265,30 @@ class PPOLearner:
         return learner, learner.load_state_dict(state)
 
 
+def open_run(rc, run_dir: str, who: str) -> tuple["PPOLearner", dict]:
+    """The learner of a training run directory (deploy.serial and learner.learner alike): built from the
+    RunConfig's policy and PPO settings, resumed from <run_dir>/checkpoint.pt when train.resume is set and the
+    file exists, and <run_dir>/config.json written. Returns (learner, counters): env_steps, episodes, wall and
+    the run index (restarts so far) of the checkpoint, or zeros."""
+    import json
+    import os
+
+    os.makedirs(run_dir, exist_ok=True)
+    path = os.path.join(run_dir, "checkpoint.pt")
+    learner = PPOLearner(rc.policy(), rc.ppo())
+    counters = {"env_steps": 0, "episodes": 0, "wall": 0.0, "run": 0}
+    if rc.train.resume and not os.path.exists(path):
+        print(f"[{who}] --resume: no {path}, starting a new run", flush=True)
+    elif rc.train.resume:
+        counters.update(learner.load(path).get("counters", {}))
+        counters["run"] = int(counters["run"]) + 1
+        print(f"[{who}] resumed {path}: update {learner.updates}, {counters['env_steps']} env steps", flush=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({"train": asdict(rc.train), "policy": asdict(learner.policy_cfg), "ppo": asdict(learner.cfg),
+                   "distributed": {"run": rc.bus.run, "max_policy_lag": rc.train.max_policy_lag}}, f, indent=1)
+    return learner, counters
+
+
 def count_fields(batch: TensorDictBase) -> int:
     """Distinct pile fields in a batch."""
     return int(torch.unique(batch["field_id"].reshape(-1)).numel())
