@@ -353,7 +353,7 @@ class SteadyClock:
 class LearnerProcess:
     """The learner's state and bus entities; `loop` is the main loop."""
 
-    def __init__(self, rc: RunConfig, a: argparse.Namespace, bus):
+    def __init__(self, rc: RunConfig, bus):
         from torch.utils.tensorboard import SummaryWriter
         from zenoh.handlers import Callback
 
@@ -499,7 +499,7 @@ def run(rc: RunConfig, a: argparse.Namespace) -> int:
     if a.threads:
         torch.set_num_threads(a.threads)
     with open_session(rc.bus.endpoint, path=a.config) as bus:
-        proc = LearnerProcess(rc, a, bus)
+        proc = LearnerProcess(rc, bus)
         print(f"[learner] ready: {rc.bus.run} on {rc.bus.endpoint}, v{proc.learner.version}, logging to {proc.run_dir}",
               flush=True)
         final = "stopped"

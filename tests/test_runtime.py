@@ -380,7 +380,7 @@ def test_actor_reports_reach_tensorboard_across_a_slow_update(zenoh_hub, run_nam
                          "16", "--frames-per-batch", "16", "--epochs", "1", "--mini-batch", "16", "--threads", "1",
                          "--logdir", str(tmp_path), "--name", "L"])
     with open_session(zenoh_hub) as bus:
-        lp = LearnerProcess(cfg, a, bus)
+        lp = LearnerProcess(cfg, bus)
         update = lp.learner.update
 
         def slow_update(batch):
@@ -488,7 +488,7 @@ def test_failed_checkpoint_write_is_logged_and_retried(zenoh_hub, run_name, tfm,
                          "32", "--frames-per-batch", "16", "--epochs", "1", "--mini-batch", "16", "--threads", "1",
                          "--checkpoint-every", "1", "--plan-every", "0", "--logdir", str(tmp_path), "--name", "L"])
     with open_session(zenoh_hub) as bus:
-        lp = LearnerProcess(cfg, a, bus)
+        lp = LearnerProcess(cfg, bus)
         real, calls = lp.learner.save, []
 
         def disk_full_once(path, extra=None):
