@@ -334,7 +334,7 @@ class _Rates:
 def parse_args(argv=None) -> tuple[RunConfig, argparse.Namespace]:
     p = parser("python -m actors.actor", __doc__)
     p.add_argument("--id", required=True, help="actor id, unique in the run")
-    add_run_arguments(p, train=("env", "feasibility", "certificate", "seed", "max_episode_steps"),
+    add_run_arguments(p, train=("env", "feasibility", "certificate", "regime", "seed", "max_episode_steps"),
                       bus=("endpoint", "run", "actor_certificate", "metrics_period"),
                       actor=("envs", "segment", "frames_ahead"))
     p.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")

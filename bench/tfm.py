@@ -28,13 +28,14 @@ from common.threads import one_thread  # noqa: E402
 one_thread()  # before numpy is imported: one core per solver process
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from actors.mdp import PileMDP  # noqa: E402
-from common.config import EnvConfig, RobotConfig  # noqa: E402
+from common.config import REGIMES, EnvConfig, RobotConfig, regime_robot  # noqa: E402
 from common.config import TFMConfig  # noqa: E402
 from common.transition import FeasibilityResult, Reason, Stage  # noqa: E402
 from feasibility_workers.tfm import TFM  # noqa: E402
@@ -78,6 +79,11 @@ def draw_action(rng: np.random.Generator, mdp: PileMDP, state, min_amplitude: fl
     return action
 
 
+RELAXED_MU = 10.0
+"""Friction coefficient at which the cones no longer bind: an NLP rejection that this μ turns feasible is the
+friction's; one that stays is the unilateral forces' and the stance boxes' along the horizon."""
+
+
 def timed(fn, *args, **kwargs):
     t0 = time.perf_counter()
     out = fn(*args, **kwargs)
@@ -95,13 +101,14 @@ def measure(req, fast: TFM, nlp_only: TFM, reference: TFM, mu=None) -> dict:
         row["cert_ms"] = timed(fast.witness, req, mu)[1]
         nlp, row["nlp_ms"] = timed(nlp_only.check, req, mu=mu)
         row["nlp_feasible"] = nlp.feasible
+        if not nlp.feasible:  # what binds: the same NLP with the friction cones opened up (μ = RELAXED_MU)
+            row["friction_bound"] = nlp_only.check(req, mu=RELAXED_MU).feasible
     return row
 
 
 def walk(kind: str, n: int, seed: int, fast: TFM, nlp_only: TFM, reference: TFM, args) -> list[dict]:
     """n checked transitions on terrain `kind`; episodes restart on success, truncation or leaving the field."""
-    robot_cfg = RobotConfig() if args.duration is None else RobotConfig(step_duration=args.duration)
-    mdp = PileMDP(EnvConfig(kind=kind, n_piles=600, robot=robot_cfg))
+    mdp = PileMDP(EnvConfig(kind=kind, n_piles=600, robot=bench_robot(args)))
     rng = np.random.default_rng([seed, KINDS.index(kind)])
     state = mdp.reset(int(rng.integers(2**31)))
     rows = []
@@ -119,6 +126,12 @@ def walk(kind: str, n: int, seed: int, fast: TFM, nlp_only: TFM, reference: TFM,
         if step.terminated or step.truncated:
             state = mdp.reset(int(rng.integers(2**31)))
     return rows
+
+
+def bench_robot(args) -> RobotConfig:
+    """The robot of --regime, with --duration instead of its step duration when given."""
+    robot = regime_robot(args.regime)
+    return robot if args.duration is None else dataclasses.replace(robot, step_duration=args.duration)
 
 
 def percentile(values, q) -> float:
@@ -156,6 +169,8 @@ def summarise(rows: list[dict], build_s: float) -> dict:
         "pre_check_median_ms": percentile(ms[pre], 50),
         "pre_check_share": float(pre.mean()),
         "nlp_reject_share": float((valid & ~nlp_feas).sum() / max(valid.sum(), 1)),
+        "nlp_reject_friction": int(sum(r.get("friction_bound", False) for r in rows)),
+        "nlp_reject_other": int(sum(r.get("friction_bound") is False for r in rows)),
         "cert_nlp_disagree": int(np.sum(valid & (feas != nlp_feas))),
         "time_limit": int(sum(r["reason"] is Reason.TIME_LIMIT for r in rows)),
         "feasible_share": float(feas.mean()),
@@ -184,7 +199,8 @@ def print_human(rows: list[dict], s: dict, title: str) -> None:
           f"p95 {s['check_p95_ms']:.2f} ms")
     print(f"  the NLP alone on the same requests: median {s['nlp_median_ms']:.1f} ms, p95 {s['nlp_p95_ms']:.1f} ms "
           f"(feasible {s['nlp_feasible_median_ms']:.1f} ms, infeasible {s['nlp_infeasible_median_ms']:.1f} ms); "
-          f"speedup {s['speedup']:.1f}x; it rejects {100 * s['nlp_reject_share']:.1f} % of them, "
+          f"speedup {s['speedup']:.1f}x; it rejects {100 * s['nlp_reject_share']:.1f} % of them "
+          f"({s['nlp_reject_friction']} feasible with the friction cones opened, {s['nlp_reject_other']} not), "
           f"{s['time_limit']} by time limit; certificate-first vs NLP alone disagree on {s['cert_nlp_disagree']}")
     print(f"  vs reference: agreement {100 * s['agreement']:.1f} % (NLP-decided {100 * s['nlp_agreement']:.1f} %), "
           f"false feasible {s['false_feasible']}, false infeasible {s['false_infeasible']}")
@@ -201,18 +217,24 @@ def main(argv=None) -> dict:
                     help="probability per swing leg of choosing a candidate pile inside its box")
     ap.add_argument("--duration", type=float, default=None,
                     help="step duration T (s) proposed by the MDP; default RobotConfig.step_duration")
+    ap.add_argument("--regime", default="default", choices=sorted(REGIMES),
+                    help="the robot's regime (common.config.REGIMES): its step duration and friction decide both "
+                         "the MDP's requests and the TFMs (default %(default)s)")
     ap.add_argument("--hard", type=int, default=0,
                     help="also measure N requests of bench.requests.hard_requests (reported under \"hard\")")
     args = ap.parse_args(argv)
-    fast = TFM(mode="fast")
-    nlp_only = TFM(tfm_cfg=TFMConfig(certificate=False))
-    reference = TFM(mode="reference")
+    robot = bench_robot(args)
+    fast = TFM(robot, mode="fast")
+    nlp_only = TFM(robot, TFMConfig(certificate=False))
+    reference = TFM(robot, mode="reference")
     rows = []
     for i, kind in enumerate(KINDS):
         rows += walk(kind, args.n // len(KINDS) + (i < args.n % len(KINDS)), args.seed, fast, nlp_only, reference,
                      args)
     s = summarise(rows, fast.build_s)
-    print_human(rows, s, f"TFM fast mode on MDP transitions (E1/E2/E3, 600 piles, T = {s['duration_s']} s)")
+    s["regime"], s["friction"] = args.regime, robot.friction
+    print_human(rows, s, f"TFM fast mode on MDP transitions (E1/E2/E3, 600 piles, regime {args.regime}: "
+                         f"T = {s['duration_s']} s, mu = {robot.friction})")
     if args.hard:
         from bench.requests import hard_requests
 

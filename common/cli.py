@@ -19,10 +19,10 @@ import functools
 import inspect
 import textwrap
 
-from common.config import ActorConfig, BusConfig, RunConfig, TrainConfig, piles_arg
+from common.config import REGIMES, ActorConfig, BusConfig, RunConfig, TrainConfig, piles_arg
 
 SECTIONS = {"train": TrainConfig, "bus": BusConfig, "actor": ActorConfig}
-CHOICES = {"env": ("E1", "E2", "E3", "E4"), "feasibility": ("tfm", "kinematic")}
+CHOICES = {"env": ("E1", "E2", "E3", "E4"), "feasibility": ("tfm", "kinematic"), "regime": tuple(REGIMES)}
 """Fields whose flags take one of these values."""
 
 

@@ -63,6 +63,25 @@ class RobotConfig:
     and the rest goes to the footprint, which sets the step length and how many piles a foot can choose from."""
 
 
+REGIMES: dict[str, dict] = {
+    "default": {},
+    "dynamic": {"step_duration": 0.12, "friction": 0.15},
+}
+"""Named RobotConfig settings (issue 13), chosen with --regime. "default": the robot above; at T = 0.5 s the NLP
+never rejects a move the kinematic boxes accept. "dynamic": a fast gait (T = 0.12 s, about four tripod steps per
+second) on wet piles (μ = 0.15, rubber on wet wood or steel): the friction cones decide. Measured on the
+kinematic-only policies of checkpoints/ (validation seed 2, Np 600, 20 episodes): the share of their accepted
+transitions that the full TFM of the regime accepts is 0.61 on E3 (0.87 at T = 0.15 s, μ = 0.15; 0.81 at
+T = 0.12 s, μ = 0.2), against 1.0 in the default regime."""
+
+
+def regime_robot(regime: str) -> "RobotConfig":
+    """The RobotConfig of a named regime (REGIMES); an unknown name raises ValueError listing them."""
+    if regime not in REGIMES:
+        raise ValueError(f"regime must be one of {sorted(REGIMES)}, got {regime!r}")
+    return RobotConfig(**REGIMES[regime])
+
+
 @dataclass(frozen=True)
 class TerrainConfig:
     """Pile fields of §4.1."""
@@ -354,6 +373,8 @@ class TrainConfig:
     valid step costs a solve, as before; the verdicts are the same)."""
     max_policy_lag: int = 2
     """The distributed learner drops frames acted with weights older than this many versions."""
+    regime: str = "default"
+    """The robot's regime (REGIMES): "default", or "dynamic" (a fast gait on wet piles, where the NLP decides)."""
 
     @property
     def piles(self) -> tuple[int, ...]:
@@ -431,7 +452,7 @@ class RunConfig:
         t = self.train
         over = {"max_steps": t.max_episode_steps} if t.max_episode_steps else {}
         return EnvConfig(kind=t.env, feasibility=t.feasibility, tfm=TFMConfig(certificate=t.certificate),
-                         **env_piles(t.piles), **over)
+                         robot=regime_robot(t.regime), **env_piles(t.piles), **over)
 
     def policy(self) -> "PolicyConfig":
         return PolicyConfig(**parse_overrides(self.overrides)["policy"])

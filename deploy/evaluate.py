@@ -52,7 +52,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from actors.episode import StepRecord
-from common.config import EnvConfig, env_piles
+from common.config import REGIMES, EnvConfig, env_piles, regime_robot
 from common.terrain import KINDS
 from common.transition import FeasibilityResult, TransitionRequest
 from deploy.progress import fmt_eta
@@ -171,7 +171,7 @@ def aggregate(rows: Sequence[dict]) -> dict:
 
 # ----- running episodes ----------------------------------------------------------------------------------------
 def build_context(checkpoint: str, env: str, piles: int, feasibility: str, max_steps: int,
-                  sample: bool = False) -> dict:
+                  sample: bool = False, regime: str = "default") -> dict:
     """MDP, checker, policy (deterministic unless `sample`) and (kinematic only) the full TFM of one evaluating
     process."""
     from actors.env import make_checker
@@ -179,7 +179,8 @@ def build_context(checkpoint: str, env: str, piles: int, feasibility: str, max_s
     from actors.mdp import PileMDP
     from feasibility_workers.tfm import TFM
 
-    cfg = EnvConfig(kind=env, feasibility=feasibility, max_steps=max_steps, **env_piles(piles))
+    cfg = EnvConfig(kind=env, feasibility=feasibility, max_steps=max_steps, robot=regime_robot(regime),
+                    **env_piles(piles))
     full_check = TFM(cfg.robot, cfg.tfm).check if feasibility == "kinematic" else None
     return {"mdp": PileMDP(cfg), "checker": make_checker(cfg), "full_check": full_check,
             "act": checkpoint_policy(checkpoint, deterministic=not sample), "max_steps": max_steps,
@@ -249,15 +250,16 @@ def validate(checkpoint: str, env: str, piles: int, episodes: int, feasibility: 
 
 def evaluate(checkpoint: str, env: str, piles: int = 600, episodes: int = 100, seed: int = 0,
              feasibility: str = "tfm", workers: int | None = None, max_steps: int = 300, *,
-             sample: bool = False, progress: bool = True, pool: bool | None = None) -> dict:
+             sample: bool = False, progress: bool = True, pool: bool | None = None, regime: str = "default") -> dict:
     """Run the protocol; returns {"config", "episodes", "aggregate"}. `pool` None: a process pool iff
     workers > 1 (True forces one, for tests)."""
     workers = min(workers or os.cpu_count() or 1, max(episodes, 1))
     checkpoint, counters = validate(checkpoint, env, piles, episodes, feasibility, workers, max_steps)
+    regime_robot(regime)  # an unknown regime is refused before any process starts
     if episodes > SEED_STRIDE:
         print(f"[evaluate] warning: {episodes} episodes > {SEED_STRIDE}: reset seeds overlap with those of "
               f"seed {seed + 1}", file=sys.stderr)
-    args = (checkpoint, env, piles, feasibility, max_steps, sample)
+    args = (checkpoint, env, piles, feasibility, max_steps, sample, regime)
     tasks = [(seed, i) for i in range(episodes)]
     rows: list[dict] = []
     t0 = time.perf_counter()
@@ -287,7 +289,7 @@ def evaluate(checkpoint: str, env: str, piles: int = 600, episodes: int = 100, s
     config = {
         "checkpoint": os.path.abspath(checkpoint), "checkpoint_counters": counters, "env": env, "piles": piles,
         "episodes": episodes, "seed": seed, "feasibility": feasibility, "workers": workers,
-        "max_steps": max_steps, "deterministic": not sample,
+        "max_steps": max_steps, "deterministic": not sample, "regime": regime,
         "reset_seeds": f"{SEED_BASE} + {SEED_STRIDE} * seed + i",
         "wall_s": time.perf_counter() - t0,
     }
@@ -308,6 +310,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="JSON with the config, every episode and the metrics (default %(default)s)")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: os.cpu_count(); 1: in process)")
     ap.add_argument("--max-steps", type=int, default=300, help="episode cap (the paper's 300)")
+    ap.add_argument("--regime", default="default", choices=sorted(REGIMES),
+                    help="the robot's regime (common.config.REGIMES; default %(default)s)")
     ap.add_argument("--sample", action="store_true",
                     help="sample actions from the policy instead of the paper's deterministic mean (a supplement: "
                          "a deterministic policy repeats a rejected action while the state stays)")
@@ -315,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     try:
         result = evaluate(a.checkpoint, a.env, a.piles, a.episodes, a.seed, a.feasibility, a.workers, a.max_steps,
-                          sample=a.sample, progress=not a.quiet)
+                          sample=a.sample, progress=not a.quiet, regime=a.regime)
     except (ValueError, FileNotFoundError) as exc:
         print(f"deploy.evaluate: error: {exc}", file=sys.stderr)
         return 2

@@ -58,7 +58,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = parser("python -m deploy.local", __doc__)
     p.add_argument("--actors", type=int, default=2, help="actor processes")
     p.add_argument("--workers", type=int, default=2, help="feasibility worker processes (tfm only)")
-    add_run_arguments(p, train=("total_steps", "env", "feasibility", "certificate", "logdir", "name", "resume", "seed",
+    add_run_arguments(p, train=("total_steps", "env", "feasibility", "certificate", "regime", "logdir", "name", "resume", "seed",
                                 "frames_per_batch", "max_policy_lag", "plan_every", "checkpoint_every",
                                 "max_episode_steps"),
                       bus=("actor_certificate",), actor=("envs", "segment"), run_file=False,

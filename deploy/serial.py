@@ -38,7 +38,7 @@ from learner.ppo import count_fields, open_run
 
 def parse_args(argv=None) -> tuple[RunConfig, argparse.Namespace]:
     p = parser("python -m deploy.serial", __doc__)
-    add_run_arguments(p, train=("env", "total_steps", "feasibility", "logdir", "name", "resume", "seed", "num_envs",
+    add_run_arguments(p, train=("env", "total_steps", "feasibility", "regime", "logdir", "name", "resume", "seed", "num_envs",
                                 "frames_per_batch", "checkpoint_every", "plan_every", "max_episode_steps",
                                 "certificate"), run_file=False)
     p.add_argument("--lr", type=float, default=None, help="override PPOConfig.lr")
@@ -126,7 +126,7 @@ def run(rc: RunConfig, args: argparse.Namespace | None = None) -> dict:
     )
     writer = SummaryWriter(run_dir)
     episodes = RunningEpisodes(100)
-    plan = PlanView(cfg.env, cfg.n_piles, cfg.feasibility, cfg.max_episode_steps)
+    plan = PlanView(rc.env())
 
     def save():
         learner.save(ckpt_path, extra={"counters": dict(counters), "train": asdict(cfg)})

@@ -25,6 +25,7 @@ import json
 import os
 import sys
 
+from common.config import REGIMES
 from deploy.evaluate import evaluate
 
 ENVS = ("E1", "E2", "E3")
@@ -61,7 +62,7 @@ def checkpoint_for(root: str, env: str, mode: str) -> tuple[str | None, str, str
 
 
 def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps: int,
-             sample: bool = False) -> dict:
+             sample: bool = False, regime: str = "default") -> dict:
     cells, notes = [], []
     for env in (*ENVS, "E4"):
         for mode in MODES:
@@ -77,12 +78,12 @@ def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps
                     print(f"[table2] {env} {where} {MODE_LABEL[mode]}: {path}", file=sys.stderr, flush=True)
                     try:
                         cell["ours"] = evaluate(path, env, piles, episodes, seed, mode, workers, max_steps,
-                                                sample=sample)["aggregate"]
+                                                sample=sample, regime=regime)["aggregate"]
                     except (ValueError, FileNotFoundError) as exc:
                         notes.append(f"{env} {where} {MODE_LABEL[mode]}: evaluation failed: {exc}")
                 cells.append(cell)
     config = {"checkpoints": root, "episodes": episodes, "seed": seed, "max_steps": max_steps,
-              "sample": sample}
+              "sample": sample, "regime": regime}
     return {"config": config, "cells": cells, "notes": notes}
 
 
@@ -121,7 +122,8 @@ def markdown(result: dict) -> str:
     lines = [
         f"# Table 2: ours (paper)\n\n{c['episodes']} episodes per cell, evaluation seed {c['seed']}, "
         f"{'sampled actions (not the paper protocol)' if c.get('sample') else 'deterministic policy'}, "
-        f"{c['max_steps']}-step cap; checkpoints under `{c['checkpoints']}`. AES = steps / start–target "
+        f"{c['max_steps']}-step cap; checkpoints under `{c['checkpoints']}`"
+        f"{'' if c.get('regime', 'default') == 'default' else ', robot regime ' + repr(c['regime'])}. AES = steps / start–target "
         "distance (mm); ATR = share of accepted transitions the full TFM accepts (policies trained without it). "
         "— : no checkpoint; – : not applicable.\n",
         "| Np | Metric | " + " | ".join(f"{e} {MODE_LABEL[m]}" for e, m in cols) + " |",
@@ -163,10 +165,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="evaluation processes (default: os.cpu_count())")
     ap.add_argument("--max-steps", type=int, default=300, help="episode cap (the paper's 300)")
     ap.add_argument("--sample", action="store_true", help="sampled instead of deterministic actions (deploy.evaluate)")
+    ap.add_argument("--regime", default="default", choices=sorted(REGIMES),
+                    help="the robot's regime (common.config.REGIMES): evaluate checkpoints trained in it")
     a = ap.parse_args(argv)
     if a.episodes < 1:
         ap.error("--episodes must be at least 1")
-    result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, a.max_steps, a.sample)
+    result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, a.max_steps, a.sample, a.regime)
     md = markdown(result)
     for path, text in ((a.out_md, md), (a.out_json, json.dumps(result, indent=1))):
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

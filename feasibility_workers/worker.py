@@ -296,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = parser("python -m feasibility_workers.worker", "Serve transition feasibility requests over Zenoh.")
     ap.add_argument("--id", required=True, help="worker id, unique in the run (letters, digits, _ . -)")
     ap.add_argument("--mode", default="fast", choices=("fast", "reference"), help="TFM mode")
-    add_run_arguments(ap, train=("certificate",), bus=("endpoint", "run", "worker_queue", "metrics_period"),
+    add_run_arguments(ap, train=("certificate", "regime"), bus=("endpoint", "run", "worker_queue", "metrics_period"),
                       piles=False, overrides=False, flags={"worker_queue": "--queue"})
     ap.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
     args = ap.parse_args(argv)

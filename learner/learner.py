@@ -318,7 +318,7 @@ class WeightsServer:
 # ----- the process ------------------------------------------------------------------------------------------------
 def parse_args(argv=None) -> tuple[RunConfig, argparse.Namespace]:
     p = parser("python -m learner.learner", __doc__)
-    add_run_arguments(p, train=("env", "feasibility", "total_steps", "logdir", "name", "resume", "seed",
+    add_run_arguments(p, train=("env", "feasibility", "regime", "total_steps", "logdir", "name", "resume", "seed",
                                 "frames_per_batch", "max_policy_lag", "plan_every", "checkpoint_every"),
                       bus=("endpoint", "run", "metrics_period"))
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
@@ -380,7 +380,7 @@ class LearnerProcess:
         # a resumed learner drops the events its predecessor logged after this checkpoint (it trains them again)
         self.writer = SummaryWriter(self.run_dir, purge_step=int(self.counters["env_steps"]) + 1 if cfg.resume
                                     else None)
-        self.plan = PlanView(cfg.env, cfg.n_piles, cfg.feasibility) if cfg.plan_every else None  # built lazily
+        self.plan = PlanView(rc.env()) if cfg.plan_every else None  # built lazily
         self.t0, self.wall0 = time.monotonic(), float(self.counters["wall"])
         self.t_metrics, self.last_lag = 0.0, float("nan")
         # subscribers before the weights queryable: an actor that got weights finds the learner listening

@@ -27,12 +27,12 @@ def log_plan(view: "PlanView", writer, step: int, actor) -> None:
 
 
 class PlanView:
-    def __init__(self, kind: str, n_piles: int, feasibility: str, max_steps: int = 0):
-        """Cheap: the MDP, its checker (a CasADi build) and the field are made at the first `run`."""
-        from common.config import EnvConfig, env_piles
+    def __init__(self, env_cfg):
+        """The validation field of a run's environment (`EnvConfig`; with a density draw, its largest Np). Cheap:
+        the MDP, its checker (a CasADi build) and the field are made at the first `run`."""
+        import dataclasses
 
-        over = {"max_steps": max_steps} if max_steps else {}
-        self.cfg = EnvConfig(kind=kind, feasibility=feasibility, **env_piles(n_piles), **over)
+        self.cfg = dataclasses.replace(env_cfg, piles_draw=())
         self.mdp = self.checker = self.start = None
 
     def _build(self) -> None:

@@ -127,7 +127,7 @@ def test_plan_picture_reaches_tensorboard(tmp_path):
 
     actor = PPOLearner(PolicyConfig(), PPOConfig()).actor
     writer = SummaryWriter(str(tmp_path))
-    info = PlanView("E1", 400, "kinematic", max_steps=5).log(writer, 7, actor)
+    info = PlanView(EnvConfig(kind="E1", feasibility="kinematic", max_steps=5, **env_piles(400))).log(writer, 7, actor)
     writer.close()
     acc = EventAccumulator(str(tmp_path), size_guidance={"images": 0})
     acc.Reload()
