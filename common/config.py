@@ -446,6 +446,12 @@ class RunConfig:
     overrides: tuple[str, ...] = ()
     """SECTION.FIELD=VALUE overrides of PolicyConfig and PPOConfig (`parse_overrides`), for learner and actors."""
 
+    def named(self) -> "RunConfig":
+        """This config with train.name filled in (`run_name` of env, feasibility, piles and seed) when empty."""
+        t = self.train
+        return self if t.name else dataclasses.replace(
+            self, train=dataclasses.replace(t, name=run_name(t.env, t.feasibility, t.piles, t.seed)))
+
     def env(self) -> "EnvConfig":
         """The environment of the run's actors, and the TFM its actors and workers build from it (so both decide
         with one robot and one TFM configuration)."""

@@ -42,7 +42,7 @@ import time
 from common import protocol as P
 from common.bus import free_endpoint, router
 from common.cli import add_run_arguments, parser, run_config
-from common.config import RunConfig, run_name
+from common.config import RunConfig
 from common.guard import Refusals, number
 from deploy.progress import fmt_eta
 from deploy.procs import Child, stop_in_order
@@ -74,11 +74,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     a = p.parse_args(argv)
     if a.actors < 1:
         p.error("--actors must be at least 1")
-    rc = run_config(a)
-    t = rc.train
-    name = t.name or run_name(t.env, t.feasibility, t.piles, t.seed)
+    rc = run_config(a).named()
+    name = rc.train.name
     a.rc = dataclasses.replace(
-        rc, train=dataclasses.replace(t, name=name, logdir=os.path.abspath(t.logdir)),
+        rc, train=dataclasses.replace(rc.train, logdir=os.path.abspath(rc.train.logdir)),
         bus=dataclasses.replace(rc.bus, run=re.sub(r"[^A-Za-z0-9_.-]", "_", name)))
     a.run_dir = os.path.join(a.rc.train.logdir, name)
     return a

@@ -19,7 +19,6 @@ from common.threads import learner_threads  # noqa: E402
 learner_threads()  # before numpy and torch load (see common/threads.py)
 
 import argparse
-import dataclasses
 import functools
 import signal
 import sys
@@ -29,7 +28,7 @@ from dataclasses import asdict
 import torch
 
 from common.cli import add_run_arguments, parser, run_config
-from common.config import RunConfig, run_name
+from common.config import RunConfig
 from deploy.progress import fmt_eta
 from learner.metrics import RunningEpisodes, batch_stats, episode_records, write_scalars
 from learner.plan_view import PlanView, log_plan
@@ -48,12 +47,9 @@ def parse_args(argv=None) -> tuple[RunConfig, argparse.Namespace]:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     a = p.parse_args(argv)
     a.set = a.set + [f"ppo.{k}={v}" for k, v in (("lr", a.lr), ("entropy_coeff", a.entropy_coeff)) if v is not None]
-    rc = run_config(a)
-    t = rc.train
-    if t.frames_per_batch % t.num_envs:
+    rc = run_config(a).named()
+    if rc.train.frames_per_batch % rc.train.num_envs:
         p.error("--frames-per-batch must be a multiple of --num-envs")
-    rc = dataclasses.replace(rc, train=dataclasses.replace(t, name=t.name or run_name(t.env, t.feasibility, t.piles,
-                                                                                        t.seed)))
     return rc, a
 
 

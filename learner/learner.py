@@ -40,7 +40,6 @@ from common.threads import learner_threads  # noqa: E402
 learner_threads()  # before torch loads (see common/threads.py)
 
 import argparse  # noqa: E402
-import dataclasses  # noqa: E402
 import math  # noqa: E402
 import queue
 import sys
@@ -52,7 +51,7 @@ import torch
 
 from common import protocol as P
 from common.cli import add_run_arguments, parser, run_config
-from common.config import RunConfig, run_name
+from common.config import RunConfig
 from common.guard import Refusals, finite, number
 from common.lifecycle import StopFlag
 from learner.plan_view import PlanView, log_plan
@@ -324,10 +323,7 @@ def parse_args(argv=None) -> tuple[RunConfig, argparse.Namespace]:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: leave torch's default)")
     p.add_argument("--config", default=None, help="Zenoh JSON5 config (default deploy/zenoh_client.json5)")
     a = p.parse_args(argv)
-    rc = run_config(a)
-    t = rc.train
-    rc = dataclasses.replace(rc, train=dataclasses.replace(t, name=t.name or run_name(t.env, t.feasibility, t.piles,
-                                                                                        t.seed)))
+    rc = run_config(a).named()
     P.keys.rollouts(rc.bus.run)
     return rc, a
 
