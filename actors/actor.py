@@ -412,7 +412,7 @@ def ship(bus, run: str, actor: Actor, pub, msg: P.RolloutBatch) -> None:
     actors claim bounds what the learner can have trained on, even for an actor killed right after a put)."""
     actor.shipped += len(msg.policy_version)
     ledger = {"incarnation": actor.incarnation, "frames_shipped": actor.shipped, "env_steps": actor.steps}
-    bus.put(P.keys.metrics(run, "ledger", actor.id), P.encode(P.Metrics("ledger", actor.id, time.time(), ledger)))
+    bus.put(P.keys.metrics(run, "ledger", actor.id), P.encode(P.Metrics.of("ledger", actor.id, ledger)))
     pub.put(P.encode(msg))
 
 
@@ -426,7 +426,7 @@ def _publish_metrics(bus, run: str, actor: Actor, feas, rates: _Rates, weights: 
               **weights.refused.metrics(), **{f"dispatcher_{k}": v for k, v in st.items()}}
     values["infer_share"] = values.pop("infer_time_s")
     try:
-        bus.put(P.keys.metrics(run, "actor", actor.id), P.encode(P.Metrics("actor", actor.id, time.time(), values)),
+        bus.put(P.keys.metrics(run, "actor", actor.id), P.encode(P.Metrics.of("actor", actor.id, values)),
                 block=False)
     except Exception as e:  # metrics are best effort
         print(f"[actor {actor.id}] metrics put failed: {e}", file=sys.stderr, flush=True)

@@ -390,7 +390,46 @@ class Metrics:
     time: float = wire(_float)
     """Wall clock (s since the epoch) of the measurement."""
     values: dict = wire(_dict_of(_scalar))
-    """name → scalar, SI units (seconds, not milliseconds)."""
+    """name → scalar, SI units (seconds, not milliseconds); the names of each role in METRIC_NAMES."""
+
+    @classmethod
+    def of(cls, role: str, id: str, values: dict) -> "Metrics":
+        """A producer's Metrics, stamped now; names METRIC_NAMES does not declare for `role` raise ValueError."""
+        import time
+
+        unknown = undeclared_metrics(role, values)
+        if unknown:
+            raise ValueError(f"{role} metrics {sorted(unknown)} are not declared in common.protocol.METRIC_NAMES")
+        return cls(role, id, time.time(), values)
+
+
+METRIC_NAMES: dict[str, tuple[frozenset, tuple[str, ...]]] = {
+    "learner": (frozenset({
+        "env_steps", "total_steps", "updates", "version", "segments_received", "frames_received", "buffered",
+        "dropped_lag", "duplicates", "gaps", "workers_alive", "actors_reporting", "env_steps_s", "success_rate",
+        "episode_reward", "episodes", "policy_lag_mean", "stale", "learner", "checkpoint_failures",
+        "train_steps_s", "steady_steps", "steady_s"}), ("refused_",)),
+    "actor": (frozenset({
+        "env_steps", "env_steps_s", "episodes_s", "segments_s", "feasibility_requests_s", "inferences_s",
+        "infer_share", "version", "in_flight", "pool_pending", "incarnation", "discarded_frames"}),
+        ("refused_", "dispatcher_")),
+    "worker": (frozenset({
+        "served", "errors", "rejected_busy", "window", "window_served", "window_errors", "busy_fraction",
+        "solve_p50", "solve_p95", "queue"}), ("refused_",)),
+    "ledger": (frozenset({"incarnation", "frames_shipped", "env_steps"}), ()),
+    "launcher": (frozenset({"given_up"}), ("restarts_",)),
+}
+"""The names of `Metrics.values` each role puts, with the prefixes of its families of names (refused_<family>:
+refused messages; dispatcher_<counter>: the actor's dispatcher totals; restarts_<role>: the launcher's). The
+learner, deploy.local and deploy.status read these names; `Metrics.of` refuses any other, so a name is typed
+here once and a producer cannot drift from its readers. (`Metrics(...)` itself stays unchecked: receivers treat
+every message as untrusted and ignore names they do not know.)"""
+
+
+def undeclared_metrics(role: str, values: dict) -> list[str]:
+    """The names in `values` that METRIC_NAMES does not declare for `role` (empty: all declared)."""
+    names, prefixes = METRIC_NAMES.get(role, (frozenset(), ()))
+    return [k for k in values if k not in names and not k.startswith(prefixes)]
 
 
 @dataclass

@@ -287,7 +287,7 @@ def _put_restarts(hub, run: str, sup: Supervisor) -> None:
     values = {f"restarts_{r}": n for r, n in sup.restarts_by_role().items()}
     values["given_up"] = len(sup.given_up())
     try:
-        hub.put(P.keys.metrics(run, "launcher", "local"), P.encode(P.Metrics("launcher", "local", time.time(), values)))
+        hub.put(P.keys.metrics(run, "launcher", "local"), P.encode(P.Metrics.of("launcher", "local", values)))
     except Exception as e:  # best effort
         print(f"[local] launcher metrics put failed: {e}", flush=True)
 

@@ -211,7 +211,7 @@ class Worker:
         self._win, self._last_metrics = _Window(), time.monotonic()
         try:
             self.bus.put(P.keys.metrics(self.run, "worker", self.wid),
-                         P.encode(P.Metrics("worker", self.wid, time.time(), values)), block=False)
+                         P.encode(P.Metrics.of("worker", self.wid, values)), block=False)
         except Exception as e:  # metrics are best effort
             print(f"worker {self.wid}: metrics put failed: {e}", file=sys.stderr)
 

@@ -474,7 +474,7 @@ class LearnerProcess:
              "checkpoint_failures": self.save_failures, **self.refused.metrics(), **self.clock.rates()}
         v = {k: (None if isinstance(x, float) and not math.isfinite(x) else x) for k, x in v.items()}
         self.bus.put(P.keys.metrics(self.run, "learner", LEARNER_ID),
-                     P.encode(P.Metrics("learner", LEARNER_ID, time.time(), v)), block=False)
+                     P.encode(P.Metrics.of("learner", LEARNER_ID, v)), block=False)
 
     def close(self, final: str) -> None:
         """Final checkpoint, last metrics and status."""

@@ -254,3 +254,23 @@ def test_rollout_consistency_is_checked_on_encode_and_decode():
         P.decode(packb(d))
     with pytest.raises(ProtocolError, match="not a message type"):
         P.encode({"type": "status"})
+
+
+def test_metric_names_are_declared_once_for_producers_and_readers():
+    """Producers build their Metrics with `Metrics.of`, which refuses a name METRIC_NAMES does not declare for
+    the role; every name the readers (learner, deploy.local, deploy.status) look up is declared for some role."""
+    import os
+    import re
+
+    with pytest.raises(ValueError, match="env_step_s"):
+        P.Metrics.of("actor", "a0", {"env_step_s": 1.0})  # a typo
+    assert P.Metrics.of("actor", "a0", {"env_steps_s": 1.0, "dispatcher_retries": 2, "refused_weights": 0}).values
+    assert P.Metrics.of("launcher", "local", {"restarts_worker": 1, "given_up": 0}).role == "launcher"
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    read = set()
+    for path in ("deploy/status.py", "deploy/local.py", "learner/learner.py"):
+        with open(os.path.join(root, path)) as f:
+            read |= set(re.findall(r"number\([\w.\[\]]+, [\"']([a-z_0-9]+)[\"']", f.read()))
+    assert len(read) >= 15, read
+    undeclared = [n for n in read if all(P.undeclared_metrics(role, {n: 0}) for role in P.METRIC_NAMES)]
+    assert not undeclared, undeclared
