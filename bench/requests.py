@@ -5,8 +5,8 @@
 - `make_requests`: synthetic transitions at rest on flat ground (feet at their box centres).
 - `hard_requests`: recorded requests made hard for the certificate and the NLP alike: short step durations,
   CoM pushed towards the edge of the support triangle, large attitude changes; each still passes the endpoint
-  check, so only the dynamics decide. `nlp_requests` keeps those the certificate cannot decide: the set the NLP
-  pool is measured on.
+  check, so only the dynamics decide. `nlp_requests` keeps those the stages before the NLP cannot decide: the set
+  the NLP pool is measured on.
 """
 
 from __future__ import annotations
@@ -67,13 +67,13 @@ def record_requests(n: int, seed: int = 0, kinds=("E1", "E2", "E3")) -> list[Tra
 
 
 def nlp_requests(n: int, seed: int = 0) -> list[TransitionRequest]:
-    """n hard requests that the certificate cannot decide, i.e. requests that need the NLP (what the worker pool
-    still solves once actors certify the rest)."""
+    """n hard requests that neither the refutation nor the certificate can decide, i.e. requests that need the
+    NLP (what the worker pool still solves once actors decide the rest)."""
     from feasibility_workers.tfm import TFM
 
     tfm, out, k = TFM(), [], 0
     while len(out) < n:
-        out += [r for r in hard_requests(max(2 * (n - len(out)), 8), seed=seed + 1000 * k) if tfm.witness(r) is None]
+        out += [r for r in hard_requests(max(2 * (n - len(out)), 8), seed=seed + 1000 * k) if tfm.pre_decide(r) is None]
         k += 1
     return out[:n]
 

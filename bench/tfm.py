@@ -2,16 +2,18 @@
 
     python -m bench.tfm --n 300 --seed 0
 
-Walks PileMDP episodes on E1, E2 and E3 (600 piles) with seeded random actions, times `TFM.check` (fast mode,
-certificate first) on every proposed transition, re-decides each with the reference mode, and commits the fast
-verdict so the walk moves on after feasible steps (states are not all initial). On the requests that pass the
-endpoint check it also times, side by side in the same run, the certificate alone (`TFM.witness`) and the NLP
-alone (the fast mode with the certificate off). Prints a human summary and, on the last line, one JSON object:
-`cert_share` (share of endpoint-passing requests the certificate decides), `cert_median_ms`, `check_median_ms`
-(the whole certificate-first check), `nlp_median_ms` (the NLP alone), `speedup` = nlp / check, `false_feasible`
-and `agreement` against the reference mode. `--hard N` adds the same figures on N requests of
-`bench.requests.hard_requests` (short steps, CoM at the box limits, large attitude changes, μ cycled through the
-configured value, 0.2 and 0.1) under "hard".
+Walks PileMDP episodes on E1, E2 and E3 (600 piles) with seeded random actions, times `TFM.check` (fast mode:
+refutation and certificate first) on every proposed transition, re-decides each with the reference mode, and
+commits the fast verdict so the walk moves on after feasible steps (states are not all initial). On the requests
+that pass the endpoint check it also times, side by side in the same run, the certificate alone (`TFM.witness`)
+and the NLP alone (the fast mode with refutation and certificate off). Prints a human summary and, on the last
+line, one JSON object: `cert_share` and `refute_share` (shares of endpoint-passing requests the certificate and
+the refutation decide), `nlp_n` (how many the NLP still had to solve), `refuted_of_nlp_rejections` (share of the
+NLP's rejections the refutation decided without it), `cert_median_ms`, `check_median_ms` (the whole fast check),
+`nlp_median_ms` (the NLP alone), `speedup` = nlp / check, `cert_nlp_disagree` (fast vs NLP alone: 0 when the
+stages change no verdict), `false_feasible` and `agreement` against the reference mode. `--hard N` adds the same
+figures on N requests of `bench.requests.hard_requests` (short steps, CoM at the box limits, large attitude
+changes, μ cycled through the configured value, 0.2 and 0.1) under "hard".
 
 Action distribution. Uniform actions in (−1, 1)⁸ almost never pass the endpoint boxes (a full-scale action moves
 the CoM further than the stance boxes' radial half-size allows, and a uniform selector often picks a pile outside
@@ -97,7 +99,7 @@ def measure(req, fast: TFM, nlp_only: TFM, reference: TFM, mu=None) -> dict:
     row = {"ms": ms, "reason": res.reason, "stage": res.stage, "feasible": res.feasible,
            "iterations": res.iterations, "ref_feasible": reference.check(req, mu=mu).feasible,
            "duration": req.duration}
-    if res.stage in (Stage.CERTIFICATE, Stage.NLP):
+    if res.stage in (Stage.REFUTATION, Stage.CERTIFICATE, Stage.NLP):
         row["cert_ms"] = timed(fast.witness, req, mu)[1]
         nlp, row["nlp_ms"] = timed(nlp_only.check, req, mu=mu)
         row["nlp_feasible"] = nlp.feasible
@@ -140,9 +142,10 @@ def percentile(values, q) -> float:
 
 def summarise(rows: list[dict], build_s: float) -> dict:
     ms = np.array([r["ms"] for r in rows])
-    valid = np.array(["nlp_ms" in r for r in rows])  # passed the endpoint check: certificate or NLP decides
+    valid = np.array(["nlp_ms" in r for r in rows])  # passed the endpoint check: refutation, certificate or NLP
     cert = np.array([r["stage"] is Stage.CERTIFICATE for r in rows])
-    nlp = valid & ~cert  # the NLP decided
+    refuted = np.array([r["stage"] is Stage.REFUTATION for r in rows])
+    nlp = valid & ~cert & ~refuted  # the NLP decided
     feas = np.array([r["feasible"] for r in rows])
     ref = np.array([r["ref_feasible"] for r in rows])
     nlp_ms = np.array([r.get("nlp_ms", np.nan) for r in rows])
@@ -156,6 +159,7 @@ def summarise(rows: list[dict], build_s: float) -> dict:
         "p95_ms": percentile(ms, 95),
         "valid_n": int(valid.sum()),
         "cert_share": float(cert.sum() / max(valid.sum(), 1)),
+        "refute_share": float(refuted.sum() / max(valid.sum(), 1)),
         "cert_median_ms": percentile(cert_ms[valid], 50),
         "check_median_ms": check_median,
         "check_p95_ms": percentile(ms[valid], 95),
@@ -169,6 +173,7 @@ def summarise(rows: list[dict], build_s: float) -> dict:
         "pre_check_median_ms": percentile(ms[pre], 50),
         "pre_check_share": float(pre.mean()),
         "nlp_reject_share": float((valid & ~nlp_feas).sum() / max(valid.sum(), 1)),
+        "refuted_of_nlp_rejections": float(refuted.sum() / max((valid & ~nlp_feas).sum(), 1)),
         "nlp_reject_friction": int(sum(r.get("friction_bound", False) for r in rows)),
         "nlp_reject_other": int(sum(r.get("friction_bound") is False for r in rows)),
         "cert_nlp_disagree": int(np.sum(valid & (feas != nlp_feas))),
@@ -194,14 +199,16 @@ def print_human(rows: list[dict], s: dict, title: str) -> None:
         print(f"  {kind}: {sum(counts.values())} checks, reasons {dict(sorted(counts.items()))}")
     print(f"  all checks: median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms")
     print(f"  endpoint check resolved {100 * s['pre_check_share']:.1f} % (median {s['pre_check_median_ms']:.3f} ms)")
-    print(f"  {s['valid_n']} passed it: the certificate decided {100 * s['cert_share']:.1f} % "
+    print(f"  {s['valid_n']} passed it: the refutation decided {100 * s['refute_share']:.1f} % "
+          f"({100 * s['refuted_of_nlp_rejections']:.0f} % of the NLP's rejections), the NLP {s['nlp_n']}, "
+          f"the certificate {100 * s['cert_share']:.1f} % "
           f"(certificate alone {s['cert_median_ms']:.3f} ms median); whole check median {s['check_median_ms']:.2f} ms, "
           f"p95 {s['check_p95_ms']:.2f} ms")
     print(f"  the NLP alone on the same requests: median {s['nlp_median_ms']:.1f} ms, p95 {s['nlp_p95_ms']:.1f} ms "
           f"(feasible {s['nlp_feasible_median_ms']:.1f} ms, infeasible {s['nlp_infeasible_median_ms']:.1f} ms); "
           f"speedup {s['speedup']:.1f}x; it rejects {100 * s['nlp_reject_share']:.1f} % of them "
           f"({s['nlp_reject_friction']} feasible with the friction cones opened, {s['nlp_reject_other']} not), "
-          f"{s['time_limit']} by time limit; certificate-first vs NLP alone disagree on {s['cert_nlp_disagree']}")
+          f"{s['time_limit']} by time limit; the fast check vs NLP alone disagree on {s['cert_nlp_disagree']}")
     print(f"  vs reference: agreement {100 * s['agreement']:.1f} % (NLP-decided {100 * s['nlp_agreement']:.1f} %), "
           f"false feasible {s['false_feasible']}, false infeasible {s['false_infeasible']}")
 
@@ -225,7 +232,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     robot = bench_robot(args)
     fast = TFM(robot, mode="fast")
-    nlp_only = TFM(robot, TFMConfig(certificate=False))
+    nlp_only = TFM(robot, TFMConfig(certificate=False, refutation=False))
     reference = TFM(robot, mode="reference")
     rows = []
     for i, kind in enumerate(KINDS):

@@ -125,6 +125,11 @@ class TFMConfig:
     NLP's decision vector tested against the NLP's own rows; if it passes, the transition is feasible without a
     solve (feasibility_workers/certificate.py). It never says "infeasible", so verdicts do not change; False
     sends every kinematically valid request to the NLP, as before."""
+    refutation: bool = True
+    """Run the refutation stage after the endpoint check (fast mode): a closed-form bound on how far the friction
+    cones let the CoM move in one rest-to-rest step; a move beyond it is infeasible without a solve
+    (feasibility_workers/refutation.py). It says "infeasible" only where no point can pass the NLP's rows, so
+    verdicts do not change; it never fires at the default robot (its bound there is ~0.55 m)."""
     reference_max_iter: int = 3000
     """Iteration cap of the reference mode used to validate the fast mode."""
     reference_tol: float = 1e-10

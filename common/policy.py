@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
 from torch import nn
@@ -402,11 +403,9 @@ WEIGHTS_VERSION_KEY = "__version__"
 """Reserved key of `export_actor_weights`' flat dict: the learner's policy version (0-d int64 array)."""
 
 
-def export_actor_weights(actor: nn.Module, version: int) -> dict[str, "np.ndarray"]:
+def export_actor_weights(actor: nn.Module, version: int) -> dict[str, np.ndarray]:
     """The actor's parameters and buffers as a flat {name: numpy array} dict (own memory, native layout), plus
     the version under WEIGHTS_VERSION_KEY. Everything the bus codec can carry; `load_actor_weights` inverts it."""
-    import numpy as np
-
     out = {k: v.detach().cpu().numpy().copy() for k, v in actor.state_dict().items()}
     out[WEIGHTS_VERSION_KEY] = np.asarray(int(version), dtype=np.int64)
     return out
@@ -425,8 +424,6 @@ def load_actor_weights(actor: nn.Module, weights: dict) -> int:
     """Load a dict made by `export_actor_weights` (numpy arrays or tensors) into `actor` in place (strict: every
     name must match, shapes and floating dtypes included, every float finite). Returns the version. Weights that do not fit raise
     ValueError before anything is copied, so a refused dict never leaves the actor half loaded."""
-    import numpy as np
-
     state = {k: torch.as_tensor(np.asarray(v)) for k, v in weights.items() if k != WEIGHTS_VERSION_KEY}
     own = actor.state_dict()
     if set(state) != set(own):

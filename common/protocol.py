@@ -38,9 +38,10 @@ __all__ = [
     "RolloutBatch", "Metrics", "Status", "Scale", "encode", "decode", "MESSAGE_TYPES",
 ]
 
-SCHEMA_VERSION = 3
-"""Bumped whenever a message's fields change; peers with another version are rejected, not misread.
-3: `Weights.learner` (the learner's incarnation)."""
+SCHEMA_VERSION = 4
+"""Bumped whenever a message's fields or the values they may hold change; peers with another version are
+rejected, not misread. 3: `Weights.learner` (the learner's incarnation). 4: a reply's stage may be
+"refutation"."""
 
 ROOT = "hexapod"
 

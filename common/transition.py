@@ -45,6 +45,9 @@ class Stage(str, enum.Enum):
     """A closed-form witness satisfied every NLP row: feasible without a solve."""
     NLP = "nlp"
     """The Ipopt solve."""
+    REFUTATION = "refutation"
+    """A closed-form bound proved that no point satisfies the NLP's rows: infeasible without a solve (last, so
+    the rollouts' stage codes of the others do not move)."""
 
 
 STAGE_CODES: tuple[str, ...] = tuple(s.value for s in Stage)

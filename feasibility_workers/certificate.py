@@ -23,9 +23,15 @@ lbg/ubg/lbz/ubz and `check_tol`). A point that passes is a witness and the trans
 proves nothing and the NLP decides as before. So the certificate can turn a solve into a fast "feasible", never
 into "infeasible".
 
-Profiles, tried in order: a sine velocity profile (smooth, zero at both ends) and a
+Profiles, tried in order: a sine velocity profile (smooth, zero at both ends), a
 triangular one (the lowest peak acceleration for a given displacement among the profiles that start and end at
-rest, 4 Δr / T² against the sine's π²/2 Δr / T²), which matters when friction is what binds.
+rest, 4 Δr / T² against the sine's π²/2 Δr / T²), which matters when friction is what binds, and a hop: one push
+in the first interval, a coast at constant horizontal velocity while the body rises and falls on reduced support,
+one brake in the last interval. Pushing harder on the ground buys friction, so the hop reaches moves up to 0.45
+μ g T² (N = 10) where the triangle stops at 0.25 μ g T²: nearly the refutation stage's bound
+(feasibility_workers/refutation.py), so with friction binding few requests are left between the two stages. Its
+depth (how much of the weight the coast leaves unsupported) is the least the move needs (`hop_depth`), and the
+stance boxes along the hop are tested like every other row.
 """
 
 from __future__ import annotations
@@ -46,7 +52,24 @@ def profiles(n: int) -> dict[str, np.ndarray]:
     k = np.arange(1, n, dtype=float)
     sine = np.sin(np.pi * k / n)
     tri = np.minimum(k, n - k)
-    return {name: np.concatenate([[0.0], w / w.sum()]) for name, w in (("sine", sine), ("triangle", tri))}
+    coast = np.ones(n - 1)
+    return {name: np.concatenate([[0.0], w / w.sum()]) for name, w in
+            (("sine", sine), ("triangle", tri), ("hop", coast))}
+
+
+HOP_MARGIN = 1.1
+"""The hop pushes this much harder than the move's horizontal push strictly needs (room for the torques)."""
+
+
+def hop_depth(request, mu: float, n: int, gravity: float) -> float:
+    """Share s ∈ [0, 1] of the weight the hop's coast leaves unsupported (s = 0: no hop). The push of the first
+    interval accelerates the CoM to the coast velocity, Δ / ((N − 1) dt) per axis; friction gives at most
+    μ g S_0 with S_0 = 1 + s (N − 2) / 2 the push's vertical force in units of m g (the vertical velocity it
+    starts must be undone by the coast's missing support)."""
+    dt = float(request.duration) / n
+    move = np.abs(np.asarray(request.com1, float)[:2] - np.asarray(request.com0, float)[:2]).max()
+    need = HOP_MARGIN * move / ((n - 1) * dt * dt * max(mu, 1e-9) * gravity)  # S_0 needed
+    return float(np.clip((need - 1.0) * 2.0 / (n - 2), 0.0, 1.0))
 
 
 @dataclass
@@ -60,7 +83,7 @@ class Witness:
     violation: float
     """Largest violation of any row or bound at z, as the NLP's g computes it (≤ check_tol)."""
     profile: str
-    """Which path profile gave it ("sine", "triangle")."""
+    """Which path profile gave it ("sine", "triangle", "hop")."""
     lp: bool
     """True if the forces needed the null-space LP (least-norm forces left a friction pyramid)."""
 
@@ -83,22 +106,25 @@ class Certifier:
         self._fn = self._build()
         self._p = np.zeros(tfm.layout.np)
         self._d = np.zeros(self.n)
+        self._s = np.zeros(1)
         self._z = np.zeros(tfm.layout.nz)
         self._viol, self._slack = np.zeros(1), np.zeros(1)
         self._buf, self._eval = self._fn.buffer()
-        for i, a in enumerate((self._p, self._d)):
+        for i, a in enumerate((self._p, self._d, self._s)):
             self._buf.set_arg(i, memoryview(a))
         for i, a in enumerate((self._z, self._viol, self._slack)):
             self._buf.set_res(i, memoryview(a))
         self._lp = None  # built on first use
 
     def _build(self) -> ca.Function:
-        """(p, d) → (z, violation, slack): the candidate of profile d (N,) for parameters p, the largest violation
-        of any NLP row or bound there, and the smallest slack of the inequality rows and bounds."""
+        """(p, d, s) → (z, violation, slack): the candidate of profile d (N,) with hop depth s (0: none) for
+        parameters p, the largest violation of any NLP row or bound there, and the smallest slack of the
+        inequality rows and bounds."""
         tfm, n = self.tfm, self.n
         cfg, L = tfm.robot.cfg, tfm.layout
         p = ca.SX.sym("p", L.np)
         d = ca.SX.sym("d", n)
+        s = ca.SX.sym("s")
         x0, xT, T = p[L.p_x0], p[L.p_xT], p[L.p_T]
         feet = [p[L.p_feet][3 * i : 3 * i + 3] for i in range(3)]
         dt = T / n
@@ -112,7 +138,16 @@ class Certifier:
             if k < n:
                 c = c + d[k]
         dk = [d[k] for k in range(n)] + [0]
-        v = [dk[k] * dr / dt for k in range(n + 1)]
+        # the hop: a vertical velocity offset that the push starts, the coast's missing support s m g undoes at
+        # g s per second, and the brake stops; it sums to zero, so the height offset h is zero at both ends
+        up = [0.0, s * (n - 2) * cfg.gravity * dt / 2] + [0.0] * (n - 1)
+        for k in range(2, n):
+            up[k] = up[k - 1] - s * cfg.gravity * dt
+        h = [0.0]
+        for k in range(n):
+            h.append(h[k] + dt * up[k])
+        r = [r[k] + ca.vertcat(0, 0, h[k]) if 0 < k < n else r[k] for k in range(n + 1)]
+        v = [dk[k] * dr / dt + ca.vertcat(0, 0, up[k]) for k in range(n + 1)]
         w = [euler_rate_matrix(th[k], ca) @ (dk[k] * dth) / dt for k in range(n + 1)]
         states = [ca.vertcat(r[k], v[k], th[k], w[k]) for k in range(1, n)]
         forces = []
@@ -129,7 +164,7 @@ class Certifier:
         ineq = lbg < ubg
         hi, lo = np.isfinite(ubg) & ineq, np.isfinite(lbg) & ineq
         slack = [ubg[hi] - g[_idx(hi)], g[_idx(lo)] - lbg[lo], z[_idx(np.isfinite(lbz))] - lbz[np.isfinite(lbz)]]
-        return ca.Function("certificate", [p, d], [z, ca.mmax(ca.vertcat(*over)), ca.mmin(ca.vertcat(*slack))])
+        return ca.Function("certificate", [p, d, s], [z, ca.mmax(ca.vertcat(*over)), ca.mmin(ca.vertcat(*slack))])
 
     # ----- the test -----------------------------------------------------------------------------------------
     def witness(self, request, mu: float) -> Witness | None:
@@ -139,6 +174,9 @@ class Certifier:
         self._p[:] = tfm.parameters(request, mu)
         for name, d in self.profiles.items():
             self._d[:] = d
+            self._s[0] = hop_depth(request, mu, self.n, tfm.robot.cfg.gravity) if name == "hop" else 0.0
+            if name == "hop" and self._s[0] == 0.0:
+                continue  # a move this short needs no hop: the triangle was the better try
             self._eval()
             violation, slack = float(self._viol[0]), float(self._slack[0])
             z, used_lp = self._z.copy(), False

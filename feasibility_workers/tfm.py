@@ -6,7 +6,10 @@ A request is decided in four stages, cheapest first:
    INVALID_INPUT and never reach the solver.
 2. `endpoint_check` (numpy, ~0.1 ms): the kinematic boxes of eq. (7) at t = 0 and t = T. This is also the
    paper's "kinematic model" baseline (the policy trained without the TFM).
-3. The certificate (`feasibility_workers.certificate`, ~0.3 ms): a point of the NLP's own decision vector built in
+3. The refutation (`feasibility_workers.refutation`, ~10 µs): a closed-form bound on the CoM move the friction
+   cones allow in one rest-to-rest step; a move beyond it satisfies no point of the NLP, so it is infeasible
+   without a solve. Never fires at the default robot; decides most rejections where friction binds.
+   The certificate (`feasibility_workers.certificate`, ~0.3 ms): a point of the NLP's own decision vector built in
    closed form and tested against the NLP's own constraint rows and bounds. If it passes, it is a witness and the
    transition is feasible without a solve; if not, it proves nothing and stage 4 decides.
 4. The NLP: direct multiple shooting of the single-rigid-body dynamics (eqs. 8–10) with explicit Euler over N
@@ -31,6 +34,7 @@ import numpy as np
 from common.config import RobotConfig, TerrainConfig, TFMConfig
 from common.robot import TRIPODS, Hexapod, rotation_rows
 from common.transition import ARRAY_SHAPES, FeasibilityResult, Reason, Stage, TransitionRequest
+from feasibility_workers.refutation import refute
 
 NX = 12
 """State x = (r (3), v (3), θ = (roll, pitch, yaw) (3), ω body-frame angular velocity (3))."""
@@ -261,13 +265,16 @@ class TFM:
     A solve that fails to converge within max_iter is therefore "infeasible": the fast mode is allowed to be
     conservative, never optimistic.
 
-    (w) can only add "feasible" verdicts that come with a witness in hand; "infeasible" still comes only from (a)
-    or the NLP. The result's `stage` says which stage decided and, for (w), `margin` the witness's smallest slack.
+    (w) can only add "feasible" verdicts that come with a witness in hand. Between (a) and (w) the refutation
+    stage (tfm_cfg.refutation, fast mode only) may say "infeasible" (reason DYNAMICS) when a closed-form bound
+    shows that no point satisfies the NLP's rows within check_tol, i.e. when (b)+(c) cannot hold; it adds no
+    verdict the rule would not give. The result's `stage` says which stage decided and, for (w), `margin` the
+    witness's smallest slack.
 
-    mode "fast": the training settings (max_iter, tol, max_cpu_time, max_wall_time from TFMConfig), certificate
-    first. mode "reference": no certificate and a tight solve (reference_tol, reference_max_iter, no practical
-    time cap), used only to validate the fast mode. Its rule differs in one point: "Solved_To_Acceptable_Level"
-    also counts for (b). At reference_tol = 1e-10 MUMPS sometimes cannot reach the tolerance and Ipopt stops after 15 iterations at the
+    mode "fast": the training settings (max_iter, tol, max_cpu_time, max_wall_time from TFMConfig), refutation and
+    certificate first. mode "reference": no refutation, no certificate and a tight solve (reference_tol,
+    reference_max_iter, no practical time cap), used only to validate the fast mode. Its rule differs in one
+    point: "Solved_To_Acceptable_Level" also counts for (b). At reference_tol = 1e-10 MUMPS sometimes cannot reach the tolerance and Ipopt stops after 15 iterations at the
     acceptable level (KKT error ≤ 1e-6) on a point that (c) certifies as feasible; treating that as infeasible
     made the reference, not the fast mode, wrong (seen once in 200 boundary cases). Feasibility is what (c)
     certifies; optimality is not asked for.
@@ -427,11 +434,11 @@ class TFM:
 
     def pre_decide(self, request: TransitionRequest, certify: bool = True, mu: float | None = None
                    ) -> FeasibilityResult | None:
-        """What the stages before the NLP decide: an invalid/endpoint rejection or (with `certify` and the stage
-        on) a certified "feasible"; None when only the NLP can decide. Actors run this before dispatching, so
-        only that rest travels to the pool."""
+        """What the stages before the NLP decide: an invalid/endpoint rejection, a refutation, or (with `certify`
+        and the stage on) a certified "feasible"; None when only the NLP can decide. Actors run this before
+        dispatching, so only that rest travels to the pool."""
         t0 = time.perf_counter()
-        result = self._pre_check(request)
+        result = self._pre_check(request) or self._refute(request, mu)
         if result is None and certify:
             result = self._certify(request, mu, False)
         if result is not None:
@@ -446,7 +453,7 @@ class TFM:
         with_trajectory: attach {"t", "x" (N+1, 12), "f" (N, 3, 3) newtons} whenever the NLP ran.
         """
         t0 = time.perf_counter()
-        result = self._pre_check(request)
+        result = self._pre_check(request) or self._refute(request, mu)
         if result is None:
             result = self._certify(request, mu, with_trajectory)
         if result is None:
@@ -462,6 +469,16 @@ class TFM:
         if reason is not None:
             return FeasibilityResult(False, reason, message=f"endpoint check: {reason.value}", stage=Stage.ENDPOINT)
         return None
+
+    def _refute(self, request: TransitionRequest, mu: float | None) -> FeasibilityResult | None:
+        """The refutation stage's rejection of a request that passed the pre-check, or None (also when off)."""
+        if not (self.cfg.refutation and self.mode == "fast"):
+            return None
+        cfg = self.robot.cfg
+        why = refute(request, cfg.friction if mu is None else mu, self.cfg.n_intervals, cfg.gravity,
+                     self.cfg.check_tol)
+        return None if why is None else FeasibilityResult(False, Reason.DYNAMICS, message=why,
+                                                          stage=Stage.REFUTATION)
 
     def witness(self, request: TransitionRequest, mu: float | None = None):
         """The certificate stage's `Witness` for a request that passed the pre-check, or None (also when the

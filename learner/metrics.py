@@ -58,9 +58,9 @@ def batch_stats(batch: TensorDictBase) -> dict[str, float]:
 def stage_stats(stage: torch.Tensor, check_s: torch.Tensor | None) -> dict[str, float]:
     """Which TFM stage decided the batch's steps, and what a check cost per stage.
 
-    "certified_share": of the steps that passed the endpoint check (decided by the certificate or the NLP), the
-    share the certificate decided; "stage/<s>": share of all steps per stage; "check_ms/<s>": mean check time
-    (ms) of the steps each stage decided."""
+    "certified_share": of the steps the certificate or the NLP decided (those that passed the endpoint check and
+    the refutation), the share the certificate decided; "stage/<s>": share of all steps per stage;
+    "check_ms/<s>": mean check time (ms) of the steps each stage decided."""
     out: dict[str, float] = {}
     counts = torch.bincount(stage, minlength=len(STAGE_CODES)).float()
     for name, c in zip(STAGE_CODES, counts.tolist()):

@@ -1,5 +1,6 @@
 """The certificate stage of the TFM (feasibility_workers/certificate.py): witnesses are real feasible points of
-the NLP, the stage never says "infeasible", and certificate-first verdicts equal the reference NLP's.
+the NLP, the stage never says "infeasible", and the fast mode's verdicts (refutation and certificate first) equal
+the reference NLP's.
 
 The big agreement test solves every request with the reference mode (~2,300 solves, about two minutes on
 2 cores); the request sets are recorded from the pile MDP (bench.requests)."""
@@ -72,7 +73,7 @@ def test_the_certificate_never_says_infeasible(fast):
     com = np.array([0.6, 0.6, 0.12])
     req = _request(robot, com, com + [0.03, 0.0, 0.0], duration=0.05)
     assert endpoint_check(robot, req) is None and fast.witness(req) is None
-    res = fast.check(req)
+    res = TFM(tfm_cfg=TFMConfig(refutation=False)).check(req)  # (the refutation stage would decide it first)
     assert res.stage is Stage.NLP and res.reason is Reason.DYNAMICS and res.margin is None
     assert TFM(tfm_cfg=TFMConfig(certificate=False)).witness(req) is None  # the stage can be switched off
 
@@ -111,6 +112,7 @@ def test_certificate_first_agrees_with_the_reference_on_every_request(fast, refe
           f"infeasible): {solver_failures}")
     assert not disagreements
     assert stages.get(Stage.NLP, 0) >= 50  # the sets really exercise the NLP behind the certificate
+    assert stages.get(Stage.REFUTATION, 0) >= 50  # and the refutation stage (short steps, low friction)
     assert stages.get(Stage.CERTIFICATE, 0) >= 2000
 
 

@@ -141,6 +141,8 @@ def _messages():
         P.FeasibilityReply.of(7, FeasibilityResult(True, Reason.OK, 0.017, 11, "Solve_Succeeded", Stage.NLP), "w0"),
         P.FeasibilityReply.of(8, FeasibilityResult(True, Reason.OK, 3e-4, 0, "certificate", Stage.CERTIFICATE, 0.02),
                               "w1"),
+        P.FeasibilityReply.of(9, FeasibilityResult(False, Reason.DYNAMICS, 2e-5, 0, "friction bound",
+                                                   Stage.REFUTATION), "w1"),
         P.ErrorReply(None, "malformed", "bad msgpack", "w1"),
         P.ErrorReply(3, "busy", "full", "w1"),
         P.Weights(12, {"pi.0.weight": torch.randn(8, 4), "pi.0.bias": np.zeros(8, dtype=np.float32)}),

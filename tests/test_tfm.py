@@ -24,9 +24,9 @@ G = 9.81
 # ----- fixtures and request builders -------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def nlp_only() -> TFM:
-    """The fast mode without the certificate stage (and without time caps, as `fast`): every kinematically
-    valid request is solved."""
-    return TFM(tfm_cfg=TFMConfig(certificate=False, **UNCAPPED), mode="fast")
+    """The fast mode without the refutation and certificate stages (and without time caps, as `fast`): every
+    kinematically valid request is solved."""
+    return TFM(tfm_cfg=TFMConfig(certificate=False, refutation=False, **UNCAPPED), mode="fast")
 
 
 @pytest.fixture(scope="module")
@@ -172,14 +172,17 @@ def test_swing_target_outside_its_box_is_swing_unreachable(fast, robot, monkeypa
 
 
 # ----- dynamics rejections -----------------------------------------------------------------------------------
-def test_same_move_much_faster_is_dynamics(fast, robot):
-    """A 2 cm shift is easy in T = 0.5 s; in 20 ms it needs ~200 m/s², far beyond what friction can give."""
+def test_same_move_much_faster_is_dynamics(fast, nlp_only, robot):
+    """A 2 cm shift is easy in T = 0.5 s; in 20 ms it needs ~200 m/s², far beyond what friction can give. The
+    NLP says so after iterating; the refutation stage says the same without a solve."""
     slow, quick = forward_move(robot, 0.02, 0.5), forward_move(robot, 0.02, 0.02)
     assert endpoint_check(robot, quick) is None
     assert fast.check(slow).feasible
-    res = fast.check(quick)
-    assert (res.feasible, res.reason) == (False, Reason.DYNAMICS)
+    res = nlp_only.check(quick)
+    assert (res.feasible, res.reason, res.stage) == (False, Reason.DYNAMICS, Stage.NLP)
     assert res.iterations > 0
+    res = fast.check(quick)
+    assert (res.feasible, res.reason, res.stage, res.iterations) == (False, Reason.DYNAMICS, Stage.REFUTATION, 0)
 
 
 def test_no_friction_forbids_horizontal_moves_but_not_standing(fast, robot):
