@@ -81,7 +81,7 @@ class Proposal:
     com: np.ndarray
     euler: np.ndarray
     swing_piles: np.ndarray  # (3,) pile indices chosen for the swing legs (-1 when request is None)
-    repaired: bool = False  # the reach projection replaced the body move (EnvConfig.reach_projection)
+    repaired: bool = False  # the reach search replaced the body move (EnvConfig.reach_projection, stall_escape)
 
 
 @dataclass(frozen=True)
@@ -203,6 +203,14 @@ class PileMDP:
                 com, euler = state.com + repaired[:3], state.euler + np.array([repaired[3], repaired[4], 0.0])
                 cands, inside = self._candidates_inside(terrain, swing, com, euler)
         moved = com - state.com
+        stalled = self.cfg.stall_escape and np.linalg.norm(moved) < STALL_MOVE <= np.linalg.norm(intended[:3])
+        if stalled:  # asked to move, boxed in: the nearest searched move that shifts the body, if any
+            escaped = self.reach.repair(terrain, state, intended, min_move=STALL_MOVE)
+            if escaped is not None:
+                repaired = escaped
+                com, euler = state.com + escaped[:3], state.euler + np.array([escaped[3], escaped[4], 0.0])
+                cands, inside = self._candidates_inside(terrain, swing, com, euler)
+                moved, stalled = com - state.com, False
         if self.cfg.selector_ranking == "intended" and np.linalg.norm(moved - intended[:3]) >= STALL_MOVE:
             cands, inside = self._candidates_intended(terrain, swing, com, euler, state, intended)
         picks = np.empty(3, dtype=np.int64)
@@ -212,6 +220,11 @@ class PileMDP:
                 cand = cand[inside[j]]
             k = min(int(np.floor(len(cand) * (a[5 + j] + 1.0) / 2.0)), len(cand) - 1)
             picks[j] = cand[k]
+        if stalled:  # no move shifts the body: land where the next step can
+            options = [c[i] if i.any() else c[:1] for c, i in zip(cands, inside)]
+            better = self.reach.best_landing(terrain, state, com, euler, options, intended[:2])
+            if better is not None:
+                picks = better
         request = TransitionRequest(
             com0=state.com, euler0=state.euler, com1=com, euler1=euler,
             stance_feet=state.feet[state.stance_legs], swing_feet=terrain.piles[picks],

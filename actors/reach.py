@@ -13,6 +13,8 @@ in one vectorised pass; the TFM still decides every proposal.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from common.robot import Hexapod, euler_to_matrix
@@ -29,6 +31,8 @@ move steps in place, and a deterministic policy then alternates between two stat
 POOL = 48
 """Piles per swing leg considered: the horizontally nearest to its box centre at the current pose (a box
 half-length, 91 mm, plus the longest move, 57 mm, holds ~25 piles of a 600-pile field)."""
+LANDING_OPTIONS = 4
+"""In-box candidates per swing leg that `best_landing` weighs (at most 4³ = 64 landings)."""
 
 
 class ReachSearch:
@@ -78,14 +82,38 @@ class ReachSearch:
                 np.hstack([grid, np.broadcast_to(a[3:], (len(grid), 2))]) * self.scale,
                 np.hstack([grid, np.zeros((len(grid), 2))]) * self.scale]
 
-    def repair(self, terrain: Terrain, state, d: np.ndarray) -> np.ndarray | None:
+    def repair(self, terrain: Terrain, state, d: np.ndarray, min_move: float = 0.0) -> np.ndarray | None:
         """`d` if every swing leg can reach a pile after it, else the first move of `candidate_moves` after which
-        they can; None if none can (the state is trapped for this search)."""
+        they can; None if none can (the state is trapped for this search). With `min_move`, only moves that shift
+        the CoM at least that far count."""
         for moves in [d[None]] + self.candidate_moves(d):
+            moves = moves[np.linalg.norm(moves[:, :3], axis=1) >= min_move]
             hit = np.flatnonzero(self.feasible(terrain, state, moves))
             if len(hit):
                 return moves[hit[0]]
         return None
+
+    def best_landing(self, terrain: Terrain, state, com, euler, options, direction) -> np.ndarray | None:
+        """For a step that leaves the body where it is: of the swing landings `options` (one array of in-box pile
+        indices per swing leg, best first), the one after which the *next* step can move the body furthest along
+        `direction` (xy), over the search grid without attitude change; if no landing allows a move along it,
+        the one that allows the longest move at all. None if no landing lets the next step move (a tenth of the
+        grid spacing)."""
+        moves = self.grid * self.scale[:3]  # (G, 3), the next step's ΔCoM
+        unit = np.asarray(direction, dtype=float) / max(float(np.linalg.norm(direction)), 1e-9)
+        gains = np.stack([moves[:, :2] @ unit, np.linalg.norm(moves[:, :2], axis=1)])  # (2, G)
+        pools = self.pools(terrain, state.stance_legs, com, euler)  # the next step's swing legs
+        floor = 0.1 * float(np.min(np.diff(GRID_XY))) * float(self.scale[0])
+        best, best_gain = [None, None], [floor, floor]
+        for landing in itertools.product(*[o[:LANDING_OPTIONS] for o in options]):
+            landing = np.array(landing)
+            ok = self.ok(terrain, state.swing_legs, terrain.piles[landing], state.stance_legs, pools,
+                         com[None] + moves, euler)
+            if ok.any():
+                for k, g in enumerate(gains[:, ok].max(axis=1)):
+                    if g > best_gain[k]:
+                        best[k], best_gain[k] = landing, g
+        return best[0] if best[0] is not None else best[1]
 
     def feasible(self, terrain: Terrain, state, moves: np.ndarray) -> np.ndarray:
         """(M,) bool of `ok` for the state moved by each of moves (M, 5)."""

@@ -1,7 +1,7 @@
 """The reachability ceiling of each Table 2 cell, before any training (`python -m bench.reach`).
 
     python -m bench.reach [--cells E1:600,E2:400,...] [--poses 200] [--episodes 40] [--seed 7]
-                          [--box-min-height 0.04] [--out reach.json]
+                          [--box-min-height 0.04] [--no-stall-escape] [--out reach.json]
 
 For every cell (terrain, Np), on fresh reset poses (seeds disjoint from evaluation and training):
   zero_move_share     every swing leg has a pile inside its box at the current pose (a zero move could step)
@@ -12,6 +12,8 @@ and for a scripted walker that heads straight for the target at full speed, rank
 reach projection on and the endpoint (kinematic) check deciding:
   walker_success      share of episodes reaching the target within the 300-step cap
   walker_trapped      share of episodes that ended in a state where no searched move works (the repair failed)
+  walker_stalled      share of episodes that reached the cap stepping in place (the body unmoved for its last
+                      20 steps or more: boxed in by its stance feet, see EnvConfig.stall_escape)
   walker_steps        mean steps of its successful episodes
 The walker is not a planner: it is a floor for what a policy can reach on that cell with the current box model.
 Prints one JSON line per cell and a final JSON object; --out writes it.
@@ -36,6 +38,8 @@ from actors.mdp import PileMDP
 from common.config import EnvConfig, RobotConfig
 
 CELLS = tuple(f"{k}:{n}" for k in ("E1", "E2", "E3") for n in (600, 500, 400))
+STALLED_RUN = 20
+"""A walker episode that reaches the cap with the body unmoved for this many steps counts as stalled."""
 SEED_BASE = 50_000_000
 """Reset seeds SEED_BASE + 1000 seed + i: apart from deploy.evaluate's (10_000_000 + 1000 S + i)."""
 
@@ -59,7 +63,7 @@ def pose_stats(mdp: PileMDP, seeds) -> dict:
 
 def walker_stats(mdp: PileMDP, seeds, max_steps: int) -> dict:
     check = make_checker(replace(mdp.cfg, feasibility="kinematic"))  # the endpoint check decides
-    success = trapped = 0
+    success = trapped = stalled = 0
     steps = []
     for s in seeds:
         st = mdp.reset(int(s))
@@ -73,12 +77,13 @@ def walker_stats(mdp: PileMDP, seeds, max_steps: int) -> dict:
                 steps.append(st.step)
                 break
             if res.terminated or res.truncated:
+                stalled += res.truncated and st.rejections >= STALLED_RUN
                 break
             if not res.accepted and mdp.reach.repair(st.episode.terrain, st, np.zeros(5)) is None:
                 trapped += 1
                 break
     n = len(seeds)
-    return {"walker_success": success / n, "walker_trapped": trapped / n,
+    return {"walker_success": success / n, "walker_trapped": trapped / n, "walker_stalled": stalled / n,
             "walker_steps": float(np.mean(steps)) if steps else None}
 
 
@@ -92,14 +97,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=300, help="walker episode cap")
     ap.add_argument("--box-min-height", type=float, default=RobotConfig().box_min_height,
                     help="RobotConfig.box_min_height of the kinematic box (m; default %(default)s)")
+    ap.add_argument("--no-stall-escape", action="store_true",
+                    help="EnvConfig.stall_escape off (a body boxed in by its stance feet steps in place)")
     ap.add_argument("--out", default="", help="also write the JSON here")
     a = ap.parse_args(argv)
     robot = RobotConfig(box_min_height=a.box_min_height)
-    out = {"box_min_height": a.box_min_height, "cells": {}}
+    out = {"box_min_height": a.box_min_height, "stall_escape": not a.no_stall_escape, "cells": {}}
     for cell in a.cells.split(","):
         kind, _, n = cell.partition(":")
         t0 = time.perf_counter()
-        mdp = PileMDP(replace(EnvConfig(kind=kind, n_piles=int(n or 600)), robot=robot))
+        mdp = PileMDP(EnvConfig(kind=kind, n_piles=int(n or 600), robot=robot, stall_escape=not a.no_stall_escape))
         base = SEED_BASE + 1000 * a.seed
         row = {**pose_stats(mdp, range(base, base + a.poses)),
                **walker_stats(mdp, range(base + 500, base + 500 + a.episodes), a.max_steps),

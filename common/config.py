@@ -203,6 +203,17 @@ class EnvConfig:
     sees a changing input and can try something else. False: only rejections count. With "intended" ranking it
     took the shipped E2 policy at Np 400 from 57.5 % to 80 % success (validation seed 2, 40 episodes; 62.5 %
     with the ranking alone, 65 % with this alone)."""
+    stall_escape: bool = True
+    """Not in the paper (issue 16). When the action asks the body to move (at least 1 mm, actors.mdp.STALL_MOVE)
+    but the projections above leave it under 1 mm (the stance boxes cut the move, or the reach repair found
+    only the zero move): the move is replaced by the nearest move of the reach search (actors.reach, nearest to
+    the move asked for) that shifts the CoM at least 1 mm with the stance feet in their boxes and a pile in every
+    swing box. If there is none, the swing feet land, among the piles inside their boxes, where the next step
+    can move the body furthest along the move asked for (else furthest at all; ReachSearch.best_landing),
+    in place of the selectors' picks. Without it the shipped E2 policy stepped in place on the same piles until
+    the cap in its failed Np 400 validation episodes: with the body boxed in, the rank-0 piles were the ones the
+    feet stood on. It took that policy from 73 % to 88 % success there (validation seed 2, 100 episodes, no
+    retraining). False: a boxed-in step stays in place and lands where the selectors say."""
     n_local: int = 16
     """Piles around each swing leg's current box centre given to the policy's foothold head, ranked like the
     candidates (`candidate_metric`)."""

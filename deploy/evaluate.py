@@ -21,13 +21,15 @@ Metrics (per episode, then over episodes; `episode_metrics` and `aggregate`):
                that the full TFM (endpoint check + NLP) also accepts; null with tfm (1 by construction).
                ATR_episode: share of successful episodes all of whose accepted transitions pass the TFM.
   mean_steps, acceptance (accepted / all steps, pooled), reasons (share of all steps by outcome).
-  repaired     share of all steps whose body move the reach projection replaced (EnvConfig.reach_projection):
-               how much of the walking the MDP's repair did rather than the policy.
+  repaired     share of all steps whose body move the reach search replaced (EnvConfig.reach_projection and
+               stall_escape): how much of the walking the MDP's repair did rather than the policy.
   outcomes     failure taxonomy, share of episodes (`outcome`): success; stuck (a run of >= STUCK_RUN consecutive
                rejections with the same reason, the deterministic policy repeating itself, or no step accepted
                at all); boundary (the same,
-               the reason being that the CoM would leave the field); wandering (the cap reached without such a
-               run: the robot kept moving but not to the target). stuck_reasons: what the stuck ones repeated.
+               the reason being that the CoM would leave the field); stalled (the cap reached stepping in place:
+               the body unmoved, every step accepted, for the last STUCK_RUN steps); wandering (the cap reached
+               otherwise: the robot kept moving but not to the target). stuck_reasons: what the stuck ones
+               repeated.
 
 Episodes run on --workers spawned processes (default: all cores; 1 runs in this process), one thread each.
 Progress goes to stderr; --out gets {"config", "episodes" (one row per episode), "aggregate"}; the aggregate is
@@ -52,15 +54,17 @@ from typing import Callable, Sequence
 import numpy as np
 
 from actors.episode import StepRecord
+from actors.mdp import STALL_MOVE
 from common.config import REGIMES, EnvConfig, env_piles, regime_robot
 from common.terrain import KINDS
 from common.transition import FeasibilityResult, TransitionRequest
 from deploy.progress import fmt_eta
 
 FEASIBILITY = ("tfm", "kinematic")
-OUTCOMES = ("success", "stuck", "boundary", "wandering")
+OUTCOMES = ("success", "stuck", "stalled", "boundary", "wandering")
 STUCK_RUN = 20
-"""Consecutive rejections with one reason that make a failed episode "stuck" (issue 16)."""
+"""Consecutive rejections with one reason that make a failed episode "stuck" (issue 16); as many final steps in
+place make it "stalled"."""
 SEED_BASE = 10_000_000
 SEED_STRIDE = 1000
 Checker = Callable[[TransitionRequest], FeasibilityResult]
@@ -91,6 +95,9 @@ def outcome(records: Sequence[StepRecord]) -> tuple[str, str | None, int | None]
         return "success", None, None
     if best >= STUCK_RUN or not any(r.step.accepted for r in records):
         return ("boundary" if best_reason == "boundary" else "stuck"), best_reason, best_start
+    tail = records[-STUCK_RUN:]
+    if len(tail) == STUCK_RUN and all(np.linalg.norm(r.step.state.com - r.state.com) < STALL_MOVE for r in tail):
+        return "stalled", None, len(records) - STUCK_RUN
     return "wandering", None, None
 
 

@@ -134,7 +134,8 @@ def markdown(result: dict) -> str:
             row = [_cell(metric, find.get((e, piles, m))) for e, m in cols]
             lines.append(f"| {piles if metric == 'AER' else ''} | {metric} | " + " | ".join(row) + " |")
     lines += ["", "## Failure taxonomy (share of episodes; deploy.evaluate's `outcomes`)", "",
-              "stuck: >= 20 consecutive rejections with one reason (or none accepted); wandering: the cap reached "
+              "stuck: >= 20 consecutive rejections with one reason (or none accepted); stalled: the cap reached "
+              "stepping in place (the body unmoved for the last 20 steps, each accepted); wandering: the cap reached "
               "while moving; boundary: stuck on leaving the field.", "",
               "| Np | " + " | ".join(f"{e} {MODE_LABEL[m]}" for e, m in cols) + " |", "|---|" + "---|" * len(cols)]
     for piles in PILES:

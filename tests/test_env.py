@@ -279,7 +279,7 @@ def test_stance_slide_keeps_the_unblocked_part_of_the_move(mdp):
     s = hand_state(mdp)
     a = np.array([1.0, 1.0, 0.5, 0.0, 0.0, -1, -1, -1])
     short = PileMDP(EnvConfig(stance_slide=False, reach_projection=False)).propose(s, a).com - s.com
-    slid = PileMDP(EnvConfig(reach_projection=False)).propose(s, a).com - s.com
+    slid = PileMDP(EnvConfig(reach_projection=False, stall_escape=False)).propose(s, a).com - s.com
     legs = s.stance_legs
     assert np.abs(mdp.robot.box_coords(legs, s.feet[legs], s.com + slid, np.zeros(3))).max() <= 1.0
     assert np.linalg.norm(slid) > np.linalg.norm(short) + 1e-3
@@ -299,8 +299,8 @@ def test_a_blocked_component_no_longer_stops_the_whole_move(mdp):
     s = State(s.episode, s.com, s.euler, s.feet, tripod=1 - s.tripod)  # same stance feet again, now at a face
     assert np.abs(mdp.robot.box_coords(legs, s.feet[legs], s.com, s.euler)).max() > 0.97
     a = np.array([1.0, 0.3, 0.0, 0.0, 0.0, -1, -1, -1])
-    shortened = PileMDP(EnvConfig(stance_slide=False, reach_projection=False)).propose(s, a).com - s.com
-    slid = PileMDP(EnvConfig(reach_projection=False)).propose(s, a).com - s.com
+    shortened = PileMDP(EnvConfig(stance_slide=False, reach_projection=False, stall_escape=False)).propose(s, a).com - s.com
+    slid = PileMDP(EnvConfig(reach_projection=False, stall_escape=False)).propose(s, a).com - s.com
     assert np.linalg.norm(shortened) < 2e-3 < 0.02 < slid[0]
 
 
@@ -342,7 +342,7 @@ def test_a_move_the_stance_boxes_block_lands_the_swing_feet_towards_it(ranking):
     """The body cannot move as asked (the stance boxes cut the move to nothing). "intended" ranks the piles
     inside each swing box by the box at the pose asked for, so rank 0 is the new pile towards the move;
     "reached" keeps the pile the foot already stands on (the step in place a deterministic policy repeats)."""
-    mdp = PileMDP(EnvConfig(reach_projection=False, selector_ranking=ranking))
+    mdp = PileMDP(EnvConfig(reach_projection=False, stall_escape=False, selector_ranking=ranking))
     s, push, intended = stalled_state(mdp)
     p = mdp.propose(s, push)
     assert np.linalg.norm(p.com - s.com) < 1e-3
@@ -365,7 +365,7 @@ def test_a_step_in_place_counts_like_a_rejection(count_stalls):
     from common.observation import PROPRIO_LAYOUT
 
     i = [n for n, k in PROPRIO_LAYOUT for _ in range(k)].index("rejections")
-    mdp = PileMDP(EnvConfig(reach_projection=False, count_stalls=count_stalls))
+    mdp = PileMDP(EnvConfig(reach_projection=False, stall_escape=False, count_stalls=count_stalls))
     s, push, _ = stalled_state(mdp)
     step = mdp.commit(s, mdp.propose(s, push), ok())
     assert step.accepted

@@ -102,6 +102,21 @@ def test_rejected_episode_by_hand(stuck):
     assert (row["tfm_checked"], row["tfm_feasible"]) == (0, 0)
 
 
+def test_stepping_in_place_until_the_cap_is_stalled_not_wandering():
+    """A policy that never asks the body to move has every step accepted and reaches the cap where it started:
+    "stalled" (the last STUCK_RUN steps in place); one that moves a little in the last steps is "wandering"."""
+    cfg = EnvConfig(kind="E1", n_piles=600, max_steps=ev.STUCK_RUN + 5)
+    mdp = PileMDP(cfg)
+    still = lambda obs, state: np.array([0, 0, 0, 0, 0, -1, -1, -1.0])  # noqa: E731
+    records = record_episode(mdp, mdp.reset(ev.episode_seed(0, 2)), still, accept)
+    row = ev.episode_metrics(records)
+    assert (row["steps"], row["accepted"], row["success"]) == (cfg.max_steps, cfg.max_steps, False)
+    assert (row["outcome"], row["stuck_from"]) == ("stalled", 5)
+    late = lambda obs, state: still(obs, state) if state.step < cfg.max_steps - 3 else straight(obs, state)  # noqa: E731
+    records = record_episode(mdp, mdp.reset(ev.episode_seed(0, 2)), late, accept)
+    assert ev.episode_metrics(records)["outcome"] == "wandering"
+
+
 def test_aggregate_by_hand(walk, stuck):
     _, _, n, w = walk
     _, s = stuck
@@ -114,7 +129,7 @@ def test_aggregate_by_hand(walk, stuck):
     assert agg["mean_steps"] == total / 2
     assert agg["acceptance"] == pytest.approx(n / total)
     assert agg["reasons"] == pytest.approx({"kinematic_end": 7 / total, "ok": n / total})
-    assert agg["outcomes"] == {"success": 0.5, "stuck": 0.5, "boundary": 0.0, "wandering": 0.0}
+    assert agg["outcomes"] == {"success": 0.5, "stuck": 0.5, "stalled": 0.0, "boundary": 0.0, "wandering": 0.0}
     assert agg["stuck_reasons"] == {"kinematic_end": 1}
     assert agg["ATR"] == pytest.approx(math.ceil(n / 2) / n)  # pooled over accepted transitions
     assert agg["ATR_episode"] == (0.0 if n > 1 else 1.0)

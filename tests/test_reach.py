@@ -6,7 +6,7 @@ import pytest
 
 from actors.env import make_checker
 from actors.episode import record_episode
-from actors.mdp import PileMDP
+from actors.mdp import STALL_MOVE, PileMDP, State
 from common.config import EnvConfig, env_piles
 from deploy import evaluate as ev
 
@@ -143,3 +143,69 @@ def test_every_start_can_take_a_first_step():
     for seed in range(15):
         s = mdp.reset(seed)
         assert mdp.reach.repair(s.episode.terrain, s, np.zeros(5)) is not None
+
+
+def walk_stalls(mdp, check, seeds, steps, action):
+    """Stall steps (body moved < STALL_MOVE) of a walker that repeats `action`, and every proposal it made."""
+    stalls, proposals = 0, []
+    for seed in seeds:
+        s = mdp.reset(seed)
+        for _ in range(steps):
+            p = mdp.propose(s, action)
+            if p.request is None:
+                break
+            proposals.append((s, p))
+            stalls += np.linalg.norm(p.com - s.com) < STALL_MOVE
+            s = mdp.commit(s, p, check(p.request)).state
+    return stalls, proposals
+
+
+def test_a_body_boxed_in_by_its_stance_feet_escapes_instead_of_stepping_in_place():
+    """A walker that always asks for the same full-speed move on sparse E2 soon has the move cut to nothing by
+    the stance boxes; then, with stall_escape, the body takes the nearest searched move of at least 1 mm (every
+    foot reachable, so the endpoint check accepts it), or, where none exists, the swing feet land on other piles
+    inside their boxes, where the next step can move. Without it the walker steps in place on the same piles."""
+    action = np.array([1.0, 0.3, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0])
+    kw = dict(kind="E2", n_piles=400, feasibility="kinematic")
+    runs = {}
+    for escape in (False, True):
+        cfg = EnvConfig(stall_escape=escape, **kw)
+        mdp = PileMDP(cfg)
+        runs[escape] = walk_stalls(mdp, make_checker(cfg), range(4), 30, action)
+    (off, _), (on, proposals) = runs[False], runs[True]
+    assert off >= 20
+    assert on <= off - 10, (on, off)  # what remains are states no searched move or landing frees
+    check = make_checker(EnvConfig(**kw))
+    escaped = [p for s, p in proposals if p.repaired and np.linalg.norm(p.com - s.com) >= STALL_MOVE]
+    assert escaped and all(check(p.request).feasible for p in escaped)
+
+
+def test_a_landing_for_a_boxed_in_body_frees_the_next_step():
+    """ReachSearch.best_landing, at the boxed-in states of the walker above (stall_escape off): the landing it
+    returns is inside the swing boxes, and after it the next step (the other tripod swinging) has a move along
+    the asked direction (or, where no landing allows one, some move) that keeps every foot reachable."""
+    action = np.array([1.0, 0.3, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0])
+    cfg = EnvConfig(kind="E2", n_piles=400, feasibility="kinematic", stall_escape=False)
+    mdp = PileMDP(cfg)
+    _, proposals = walk_stalls(mdp, make_checker(cfg), range(4), 30, action)
+    freed = forward = 0
+    for s, p in proposals:
+        if np.linalg.norm(p.com - s.com) >= STALL_MOVE:
+            continue
+        terrain = s.episode.terrain
+        cands, inside = mdp._candidates_inside(terrain, s.swing_legs, p.com, p.euler)
+        options = [c[i] for c, i in zip(cands, inside)]
+        landing = mdp.reach.best_landing(terrain, s, p.com, p.euler, options, action[:2])
+        if landing is None:
+            continue
+        freed += 1
+        u = mdp.robot.box_coords(s.swing_legs, terrain.piles[landing], p.com, p.euler)
+        assert np.abs(u).max() <= 1.0
+        feet = s.feet.copy()
+        feet[s.swing_legs] = terrain.piles[landing]
+        nxt = State(s.episode, p.com, p.euler, feet, tripod=1 - s.tripod)
+        moves = np.hstack([mdp.reach.grid, np.zeros((len(mdp.reach.grid), 2))]) * mdp.scale
+        ok = mdp.reach.feasible(terrain, nxt, moves)
+        assert ok[np.linalg.norm(moves[:, :2], axis=1) > 1e-3].any()
+        forward += bool(ok[moves[:, :2] @ action[:2] > 1e-3].any())
+    assert freed >= 20 and forward >= 5, (freed, forward)
