@@ -1,8 +1,6 @@
 """Policy/value networks: GAT equations, invariance to pile order and padding, once-per-field encoding, TorchRL
 wrappers, weight export."""
 
-import math
-
 import pytest
 import torch
 from tensordict import TensorDict
@@ -65,7 +63,6 @@ def repad(td, max_piles, garbage=False):
     """The same fields padded to `max_piles` rows (padding rows point at themselves); `garbage` fills padded
     coordinates with random values instead of zeros."""
     n = td.shape[0]
-    P = td["piles"].shape[1]
     real = int(td["pile_mask"][0].sum())
     out = td.clone()
     piles = torch.zeros(n, max_piles, 3)
