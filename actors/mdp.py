@@ -82,6 +82,7 @@ class Proposal:
     euler: np.ndarray
     swing_piles: np.ndarray  # (3,) pile indices chosen for the swing legs (-1 when request is None)
     repaired: bool = False  # the reach search replaced the body move (EnvConfig.reach_projection, stall_escape)
+    relanded: bool = False  # best_landing replaced the selectors' footholds (stall_escape, cramped_landing)
 
 
 @dataclass(frozen=True)
@@ -220,17 +221,20 @@ class PileMDP:
                 cand = cand[inside[j]]
             k = min(int(np.floor(len(cand) * (a[5 + j] + 1.0) / 2.0)), len(cand) - 1)
             picks[j] = cand[k]
-        if stalled:  # no move shifts the body: land where the next step can
+        asked, reached = float(np.linalg.norm(intended[:2])), float(np.linalg.norm(moved[:2]))
+        cramped = asked >= STALL_MOVE and reached < self.cfg.cramped_landing * asked
+        relanded = False
+        if stalled or cramped:  # the body is boxed in: land where the next step can move
             options = [c[i] if i.any() else c[:1] for c, i in zip(cands, inside)]
             better = self.reach.best_landing(terrain, state, com, euler, options, intended[:2])
             if better is not None:
-                picks = better
+                relanded, picks = not np.array_equal(better, picks), better
         request = TransitionRequest(
             com0=state.com, euler0=state.euler, com1=com, euler1=euler,
             stance_feet=state.feet[state.stance_legs], swing_feet=terrain.piles[picks],
             stance_tripod=state.tripod, duration=self.cfg.robot.step_duration,
         )  # fmt: skip
-        return Proposal(request, com, euler, picks, repaired is not None)
+        return Proposal(request, com, euler, picks, repaired is not None, relanded)
 
     def _candidates_inside(self, terrain: Terrain, legs, com, euler) -> tuple[np.ndarray, np.ndarray]:
         """The n_p candidates of each swing leg at a pose and whether each lies inside the leg's box there."""

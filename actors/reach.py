@@ -13,8 +13,6 @@ in one vectorised pass; the TFM still decides every proposal.
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 
 from common.robot import Hexapod, euler_to_matrix
@@ -51,19 +49,27 @@ class ReachSearch:
         At a fixed attitude a box coordinate is affine in the CoM, u = A p − A r − o with A = B R_leg Rᵀ, so all
         poses cost one broadcast subtraction."""
         r_t = euler_to_matrix(euler).T
-        a_st = self.robot._box_lin[stance_legs] @ r_t  # (3, 3, 3)
+        good = np.all(self._inside(stance_legs, np.asarray(stance_feet)[:, None], com, r_t), axis=0)[0]
+        return good & self._swing_ok(terrain, swing_legs, pools, com, r_t)
+
+    def _inside(self, legs, feet, com, r_t) -> np.ndarray:
+        """(L, O, M) bool: foot o of leg l (feet (L, O, 3)) inside the leg's box at pose m (com (M, 3))."""
+        a = self.robot._box_lin[legs] @ r_t  # (L, 3, 3)
+        ap = np.einsum("lab,lob->loa", a, feet) - self.robot._box_off[legs][:, None]  # (L, O, 3)
+        ar = np.einsum("lab,mb->lma", a, com)  # (L, M, 3)
+        return np.all(np.abs(ap[:, :, None] - ar[:, None]) <= 1.0, axis=-1)
+
+    def _swing_ok(self, terrain: Terrain, swing_legs, pools, com, r_t) -> np.ndarray:
+        """(M,) bool: CoM in the field and every swing leg with a pile of its pool inside its box."""
         a_sw = self.robot._box_lin[swing_legs] @ r_t
-        st = (np.einsum("lab,lb->la", a_st, stance_feet) - self.robot._box_off[stance_legs])[None] \
-            - np.einsum("lab,mb->mla", a_st, com)  # (M, 3, 3)
-        good = np.all(np.abs(st) <= 1.0, axis=(1, 2))
         ap = np.einsum("lab,lkb->lka", a_sw, terrain.piles[pools]) - self.robot._box_off[swing_legs][:, None]
         ar = np.einsum("lab,mb->mla", a_sw, com)  # (M, 3, 3)
         lo, hi = ar.min(axis=0), ar.max(axis=0)  # a pile outside [lo − 1, hi + 1] is inside at no pose
+        x0, x1, y0, y1 = terrain.bounds
+        good = (com[:, 0] >= x0) & (com[:, 0] <= x1) & (com[:, 1] >= y0) & (com[:, 1] <= y1)
         for leg in range(len(swing_legs)):
             near = ap[leg][np.all((ap[leg] >= lo[leg] - 1.0) & (ap[leg] <= hi[leg] + 1.0), axis=1)]  # (K', 3)
             good &= np.any(np.all(np.abs(near[None] - ar[:, leg, None, :]) <= 1.0, axis=-1), axis=-1)
-        x0, x1, y0, y1 = terrain.bounds
-        good &= (com[:, 0] >= x0) & (com[:, 0] <= x1) & (com[:, 1] >= y0) & (com[:, 1] <= y1)
         return good
 
     def pools(self, terrain: Terrain, swing_legs, com, euler) -> np.ndarray:
@@ -102,18 +108,21 @@ class ReachSearch:
         moves = self.grid * self.scale[:3]  # (G, 3), the next step's ΔCoM
         unit = np.asarray(direction, dtype=float) / max(float(np.linalg.norm(direction)), 1e-9)
         gains = np.stack([moves[:, :2] @ unit, np.linalg.norm(moves[:, :2], axis=1)])  # (2, G)
-        pools = self.pools(terrain, state.stance_legs, com, euler)  # the next step's swing legs
+        poses, r_t = com[None] + moves, euler_to_matrix(euler).T
+        swing_ok = self._swing_ok(terrain, state.stance_legs, self.pools(terrain, state.stance_legs, com, euler),
+                                  poses, r_t)  # the next step's swing legs: today's stance legs
+        options = [np.asarray(o)[:LANDING_OPTIONS] for o in options]
+        n = max(len(o) for o in options)
+        feet = np.stack([terrain.piles[np.pad(o, (0, n - len(o)), mode="edge")] for o in options])  # (3, n, 3)
+        inside = self._inside(state.swing_legs, feet, poses, r_t) & swing_ok  # (3, n, G)
+        ok = inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]  # (n, n, n, G)
         floor = 0.1 * float(np.min(np.diff(GRID_XY))) * float(self.scale[0])
-        best, best_gain = [None, None], [floor, floor]
-        for landing in itertools.product(*[o[:LANDING_OPTIONS] for o in options]):
-            landing = np.array(landing)
-            ok = self.ok(terrain, state.swing_legs, terrain.piles[landing], state.stance_legs, pools,
-                         com[None] + moves, euler)
-            if ok.any():
-                for k, g in enumerate(gains[:, ok].max(axis=1)):
-                    if g > best_gain[k]:
-                        best[k], best_gain[k] = landing, g
-        return best[0] if best[0] is not None else best[1]
+        for gain in gains:  # along the direction first, else the longest move at all
+            best = np.where(ok, gain, -np.inf).max(axis=-1)  # (n, n, n); the first of equal landings wins
+            flat = int(np.argmax(best))
+            if best.ravel()[flat] > floor:
+                return np.array([o[min(i, len(o) - 1)] for o, i in zip(options, np.unravel_index(flat, best.shape))])
+        return None
 
     def feasible(self, terrain: Terrain, state, moves: np.ndarray) -> np.ndarray:
         """(M,) bool of `ok` for the state moved by each of moves (M, 5)."""

@@ -214,6 +214,16 @@ class EnvConfig:
     the cap in its failed Np 400 validation episodes: with the body boxed in, the rank-0 piles were the ones the
     feet stood on. It took that policy from 73 % to 88 % success there (validation seed 2, 100 episodes, no
     retraining). False: a boxed-in step stays in place and lands where the selectors say."""
+    cramped_landing: float = 0.5
+    """Not in the paper (issue 16). When the body covers less than this fraction of the horizontal move the
+    action asked for (the stance boxes or the reach repair cut it), the swing feet land as in stall_escape's
+    last resort: among the piles inside their boxes, where the next step can move the body furthest along the
+    move asked for (ReachSearch.best_landing), in place of the selectors' picks. A cramped body is one whose
+    stance feet stand where the policy cannot go: with rank-0 footholds it lands on piles that cramp the next
+    step too, and walks a few millimetres back and forth until the cap (the "wandering" failures of the shipped
+    policies at Np 400). Validation seeds 2 (100 episodes) and 3 (150), shipped policies, no retraining, 0 → 0.5:
+    E1/400 97 → 99 % and 95.3 → 97.3 %, E2/400 89 → 93 % and 82.7 → 84.7 %, E3/400 95 → 96 % and 98.7 → 98 %;
+    E1/600, E2/500, E2/600, E3/500, E3/600 unchanged (seed 2). 0: only at stalls (stall_escape)."""
     n_local: int = 16
     """Piles around each swing leg's current box centre given to the policy's foothold head, ranked like the
     candidates (`candidate_metric`)."""

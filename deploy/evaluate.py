@@ -23,6 +23,8 @@ Metrics (per episode, then over episodes; `episode_metrics` and `aggregate`):
   mean_steps, acceptance (accepted / all steps, pooled), reasons (share of all steps by outcome).
   repaired     share of all steps whose body move the reach search replaced (EnvConfig.reach_projection and
                stall_escape): how much of the walking the MDP's repair did rather than the policy.
+  relanded     share of all steps whose swing footholds ReachSearch.best_landing chose instead of the selectors
+               (EnvConfig.stall_escape and cramped_landing).
   outcomes     failure taxonomy, share of episodes (`outcome`): success; stuck (a run of >= STUCK_RUN consecutive
                rejections with the same reason, the deterministic policy repeating itself, or no step accepted
                at all); boundary (the same,
@@ -119,6 +121,7 @@ def episode_metrics(records: Sequence[StepRecord], full_check: Checker | None = 
         "steps": steps,
         "accepted": len(accepted),
         "repaired": sum(bool(r.proposal.repaired) for r in records),
+        "relanded": sum(bool(r.proposal.relanded) for r in records),
         "success": bool(last.success),
         "reward": float(sum(r.step.reward for r in records)),
         "start_target_mm": dist_mm,
@@ -169,6 +172,7 @@ def aggregate(rows: Sequence[dict]) -> dict:
         "mean_steps": steps / len(rows),
         "acceptance": sum(r["accepted"] for r in rows) / steps,
         "repaired": sum(r.get("repaired", 0) for r in rows) / steps,
+        "relanded": sum(r.get("relanded", 0) for r in rows) / steps,
         "reasons": {k: v / steps for k, v in sorted(reasons.items())},
         "outcomes": {k: sum(r["outcome"] == k for r in rows) / len(rows) for k in OUTCOMES},
         "stuck_reasons": dict(Counter(r["stuck_reason"] for r in rows if r["stuck_reason"])),

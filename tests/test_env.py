@@ -342,7 +342,8 @@ def test_a_move_the_stance_boxes_block_lands_the_swing_feet_towards_it(ranking):
     """The body cannot move as asked (the stance boxes cut the move to nothing). "intended" ranks the piles
     inside each swing box by the box at the pose asked for, so rank 0 is the new pile towards the move;
     "reached" keeps the pile the foot already stands on (the step in place a deterministic policy repeats)."""
-    mdp = PileMDP(EnvConfig(reach_projection=False, stall_escape=False, selector_ranking=ranking))
+    mdp = PileMDP(EnvConfig(reach_projection=False, stall_escape=False, cramped_landing=0.0,
+                            selector_ranking=ranking))
     s, push, intended = stalled_state(mdp)
     p = mdp.propose(s, push)
     assert np.linalg.norm(p.com - s.com) < 1e-3

@@ -209,3 +209,71 @@ def test_a_landing_for_a_boxed_in_body_frees_the_next_step():
         assert ok[np.linalg.norm(moves[:, :2], axis=1) > 1e-3].any()
         forward += bool(ok[moves[:, :2] @ action[:2] > 1e-3].any())
     assert freed >= 20 and forward >= 5, (freed, forward)
+
+
+def next_step_gain(mdp, s, p, landing, direction):
+    """The furthest the next step (other tripod swinging, no attitude change) can move along `direction` after
+    the swing legs of proposal `p` land on `landing`, by the scalar search `ReachSearch.feasible`; -inf if it
+    cannot move along it."""
+    terrain = s.episode.terrain
+    feet = s.feet.copy()
+    feet[s.swing_legs] = terrain.piles[landing]
+    nxt = State(s.episode, p.com, p.euler, feet, tripod=1 - s.tripod)
+    moves = np.hstack([mdp.reach.grid, np.zeros((len(mdp.reach.grid), 2))]) * mdp.scale
+    gain = moves[:, :2] @ (direction / np.linalg.norm(direction))
+    ok = mdp.reach.feasible(terrain, nxt, moves)
+    return float(gain[ok].max()) if ok.any() else -np.inf
+
+
+def test_best_landing_is_the_best_of_every_landing_tried_one_by_one():
+    """The vectorised best_landing returns the landing a one-by-one search over every combination of the swing
+    legs' options finds best (the next step's furthest move along the asked direction, the first of equals)."""
+    import itertools
+
+    from actors.reach import LANDING_OPTIONS
+
+    action = np.array([1.0, 0.3, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0])
+    cfg = EnvConfig(kind="E2", n_piles=400, feasibility="kinematic", stall_escape=False, cramped_landing=0.0)
+    mdp = PileMDP(cfg)
+    _, proposals = walk_stalls(mdp, make_checker(cfg), range(3), 30, action)
+    checked = 0
+    for s, p in proposals[::4]:
+        terrain = s.episode.terrain
+        cands, inside = mdp._candidates_inside(terrain, s.swing_legs, p.com, p.euler)
+        options = [c[i] if i.any() else c[:1] for c, i in zip(cands, inside)]
+        got = mdp.reach.best_landing(terrain, s, p.com, p.euler, options, action[:2])
+        landings = [np.array(x) for x in itertools.product(*[o[:LANDING_OPTIONS] for o in options])]
+        gains = [next_step_gain(mdp, s, p, x, action[:2]) for x in landings]
+        floor = 0.1 * 0.25 * cfg.max_dcom_xy  # a tenth of the grid spacing
+        if max(gains) > floor:
+            assert got is not None and np.array_equal(got, landings[int(np.argmax(gains))])
+            checked += 1
+    assert checked >= 5, checked
+
+
+def test_a_cramped_step_lands_where_the_next_step_gets_further():
+    """cramped_landing: where the stance boxes cut a move to less than half of what was asked, the swing feet
+    land (best_landing) where the next step can move at least as far along the asked direction as from the
+    selectors' piles, and further at some steps; every other proposal is the one the selectors make. Over a
+    few seeds the walker gets further along its direction."""
+    action = np.array([0.5, -1.0, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0])
+    u = action[:2] / np.linalg.norm(action[:2])
+    kw = dict(kind="E2", n_piles=400, feasibility="kinematic")
+    on, off = PileMDP(EnvConfig(cramped_landing=0.5, **kw)), PileMDP(EnvConfig(cramped_landing=0.0, **kw))
+    check = make_checker(EnvConfig(**kw))
+    asked = np.linalg.norm(action[:2]) * on.cfg.max_dcom_xy
+    progress, better = {}, 0
+    for mdp in (on, off):
+        _, proposals = walk_stalls(mdp, check, range(8), 30, action)
+        progress[mdp is on] = sum((p.com - s.com)[:2] @ u for s, p in proposals if check(p.request).feasible)
+        for s, p in proposals if mdp is on else []:
+            q = off.propose(s, action)
+            if np.linalg.norm((p.com - s.com)[:2]) >= 0.5 * asked:
+                assert np.array_equal(p.swing_piles, q.swing_piles) and not p.relanded
+                continue
+            g_on = next_step_gain(on, s, p, p.swing_piles, action[:2])
+            g_off = next_step_gain(on, s, q, q.swing_piles, action[:2])
+            assert g_on >= g_off
+            better += g_on > g_off
+    assert better >= 10, better
+    assert progress[True] > progress[False], progress
