@@ -112,6 +112,8 @@ class ReachSearch:
         swing_ok = self._swing_ok(terrain, state.stance_legs, self.pools(terrain, state.stance_legs, com, euler),
                                   poses, r_t)  # the next step's swing legs: today's stance legs
         options = [np.asarray(o)[:LANDING_OPTIONS] for o in options]
+        if not all(len(o) for o in options):  # a leg with nowhere to land
+            return None
         n = max(len(o) for o in options)
         feet = np.stack([terrain.piles[np.pad(o, (0, n - len(o)), mode="edge")] for o in options])  # (3, n, 3)
         inside = self._inside(state.swing_legs, feet, poses, r_t) & swing_ok  # (3, n, G)

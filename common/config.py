@@ -221,7 +221,7 @@ class EnvConfig:
     move asked for (ReachSearch.best_landing), in place of the selectors' picks. A cramped body is one whose
     stance feet stand where the policy cannot go: with rank-0 footholds it lands on piles that cramp the next
     step too, and walks a few millimetres back and forth until the cap (the "wandering" failures of the shipped
-    policies at Np 400). Validation seeds 2 (100 episodes) and 3 (150), shipped policies, no retraining, 0 → 0.5:
+    policies at Np 400). Validation seeds 2 (100 episodes) and 3 (150), the policies shipped before it, 0 → 0.5:
     E1/400 97 → 99 % and 95.3 → 97.3 %, E2/400 89 → 93 % and 82.7 → 84.7 %, E3/400 95 → 96 % and 98.7 → 98 %;
     E1/600, E2/500, E2/600, E3/500, E3/600 unchanged (seed 2). 0: only at stalls (stall_escape)."""
     n_local: int = 16
