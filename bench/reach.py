@@ -1,7 +1,8 @@
 """The reachability ceiling of each Table 2 cell, before any training (`python -m bench.reach`).
 
     python -m bench.reach [--cells E1:600,E2:400,...] [--poses 200] [--episodes 40] [--seed 7]
-                          [--box-min-height 0.04] [--no-stall-escape] [--out reach.json]
+                          [--box-min-height 0.04] [--no-stall-escape] [--no-cramped-landing]
+                          [--out reach.json]
 
 For every cell (terrain, Np), on fresh reset poses (seeds disjoint from evaluation and training):
   zero_move_share     every swing leg has a pile inside its box at the current pose (a zero move could step)
@@ -99,14 +100,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="RobotConfig.box_min_height of the kinematic box (m; default %(default)s)")
     ap.add_argument("--no-stall-escape", action="store_true",
                     help="EnvConfig.stall_escape off (a body boxed in by its stance feet steps in place)")
+    ap.add_argument("--no-cramped-landing", action="store_true",
+                    help="EnvConfig.cramped_landing 0 (a body whose move is cut lands where the selectors say)")
     ap.add_argument("--out", default="", help="also write the JSON here")
     a = ap.parse_args(argv)
     robot = RobotConfig(box_min_height=a.box_min_height)
-    out = {"box_min_height": a.box_min_height, "stall_escape": not a.no_stall_escape, "cells": {}}
+    switches = {"stall_escape": not a.no_stall_escape,
+                "cramped_landing": 0.0 if a.no_cramped_landing else EnvConfig().cramped_landing}
+    out = {"box_min_height": a.box_min_height, **switches, "cells": {}}
     for cell in a.cells.split(","):
         kind, _, n = cell.partition(":")
         t0 = time.perf_counter()
-        mdp = PileMDP(EnvConfig(kind=kind, n_piles=int(n or 600), robot=robot, stall_escape=not a.no_stall_escape))
+        mdp = PileMDP(EnvConfig(kind=kind, n_piles=int(n or 600), robot=robot, **switches))
         base = SEED_BASE + 1000 * a.seed
         row = {**pose_stats(mdp, range(base, base + a.poses)),
                **walker_stats(mdp, range(base + 500, base + 500 + a.episodes), a.max_steps),
