@@ -17,7 +17,7 @@ import numpy as np
 
 from actors.episode import StepRecord, checkpoint_policy, greedy_policy, random_policy, record_episode
 from actors.mdp import BOUNDARY, PileMDP
-from common.config import EnvConfig
+from common.config import EnvConfig, checkpoint_env
 from common.robot import euler_to_matrix
 
 LEG_COLOURS = ("tab:red", "tab:orange", "tab:olive", "tab:green", "tab:cyan", "tab:purple")
@@ -93,7 +93,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="reset seed of the episode drawn (default %(default)s)")
     ap.add_argument("--feasibility", default="tfm", choices=["tfm", "kinematic"],
                     help="how transitions are decided (default %(default)s)")
-    ap.add_argument("--policy", default="random", help="random, greedy (sampling baseline) or a checkpoint path")
+    ap.add_argument("--policy", default="random",
+                    help="random, greedy (sampling baseline) or a checkpoint path (its run's MDP switches apply)")
     ap.add_argument("--deterministic", action="store_true", help="checkpoint policy: mean actions, not samples")
     ap.add_argument("--steps", type=int, default=300, help="episode cap (default %(default)s)")
     ap.add_argument("--out", default="plan.png", help="PNG to write (default %(default)s)")
@@ -101,7 +102,12 @@ def main(argv=None) -> int:
 
     from actors.env import make_checker
 
-    cfg = EnvConfig(kind=args.env, n_piles=args.piles, feasibility=args.feasibility)
+    switches = {}
+    if args.policy not in ("random", "greedy"):  # the MDP the checkpoint's run trained under
+        from common import checkpoint as ckpt
+
+        switches = checkpoint_env(ckpt.load(args.policy))
+    cfg = EnvConfig(kind=args.env, n_piles=args.piles, feasibility=args.feasibility, **switches)
     mdp = PileMDP(cfg)
     checker = make_checker(cfg)
     if args.policy == "random":

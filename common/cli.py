@@ -7,7 +7,7 @@ the field's (`--total-steps` for TrainConfig.total_steps), its type the default'
 
 A flag left out keeps the value of the `--run-config` file (or the dataclass default without one); `--piles`
 sets TrainConfig.n_piles and piles_draw together; `--set`, `--epochs` and `--mini-batch` add overrides of
-PolicyConfig / PPOConfig (RunConfig.overrides).
+PolicyConfig / PPOConfig and the MDP's EnvConfig switches (RunConfig.overrides).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import functools
 import inspect
 import textwrap
 
-from common.config import REGIMES, ActorConfig, BusConfig, RunConfig, TrainConfig, piles_arg
+from common.config import REGIMES, ActorConfig, BusConfig, RunConfig, TrainConfig, parse_overrides, piles_arg
 
 SECTIONS = {"train": TrainConfig, "bus": BusConfig, "actor": ActorConfig}
 CHOICES = {"env": ("E1", "E2", "E3", "E4"), "feasibility": ("tfm", "kinematic"), "regime": tuple(REGIMES)}
@@ -82,7 +82,8 @@ def add_run_arguments(p: argparse.ArgumentParser, train=(), bus=(), actor=(), pi
                        help="piles per field, Np; several (400,500,600): each episode draws one (default 600)")
     if overrides:
         p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
-                       help="PolicyConfig / PPOConfig overrides, e.g. policy.init_log_std=-1.6 ppo.gamma=0.98")
+                       help="PolicyConfig / PPOConfig overrides and MDP switches (EnvConfig, kept in the "
+                            "checkpoints), e.g. policy.init_log_std=-1.6 ppo.gamma=0.98 env.cramped_landing=0")
         p.add_argument("--epochs", type=int, default=None, help="override PPOConfig.ppo_epochs")
         p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
 
@@ -104,4 +105,6 @@ def run_config(a: argparse.Namespace) -> RunConfig:
     extra = list(given.get("set") or [])
     extra += [f"ppo.{k}={v}" for k, v in (("ppo_epochs", given.get("epochs")), ("mini_batch_size",
                                                                                given.get("mini_batch"))) if v]
-    return RunConfig(**parts, overrides=rc.overrides + tuple(extra))
+    out = RunConfig(**parts, overrides=rc.overrides + tuple(extra))
+    parse_overrides(out.overrides)  # a bad --set fails here, with its message, not in a child process
+    return out

@@ -470,7 +470,8 @@ class RunConfig:
     bus: BusConfig = field(default_factory=BusConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     overrides: tuple[str, ...] = ()
-    """SECTION.FIELD=VALUE overrides of PolicyConfig and PPOConfig (`parse_overrides`), for learner and actors."""
+    """SECTION.FIELD=VALUE overrides of PolicyConfig, PPOConfig and the MDP's EnvConfig switches
+    (`parse_overrides`), for learner and actors."""
 
     def named(self) -> "RunConfig":
         """This config with train.name filled in (`run_name` of env, feasibility, piles and seed) when empty."""
@@ -484,7 +485,11 @@ class RunConfig:
         t = self.train
         over = {"max_steps": t.max_episode_steps} if t.max_episode_steps else {}
         return EnvConfig(kind=t.env, feasibility=t.feasibility, tfm=TFMConfig(certificate=t.certificate),
-                         robot=regime_robot(t.regime), **env_piles(t.piles), **over)
+                         robot=regime_robot(t.regime), **env_piles(t.piles), **over, **self.env_switches())
+
+    def env_switches(self) -> dict:
+        """The `--set env.FIELD=VALUE` MDP switches of the run (saved with its checkpoints)."""
+        return parse_overrides(self.overrides)["env"]
 
     def policy(self) -> "PolicyConfig":
         return PolicyConfig(**parse_overrides(self.overrides)["policy"])
@@ -550,24 +555,41 @@ def env_piles(piles: tuple[int, ...] | int) -> dict:
             "max_piles": max(EnvConfig.max_piles, top)}
 
 
-def parse_overrides(items: list[str]) -> dict[str, dict]:
-    """{"policy": {...}, "ppo": {...}} from SECTION.FIELD=VALUE strings, values typed like the field default."""
-    classes = {"policy": PolicyConfig, "ppo": PPOConfig}
-    out: dict[str, dict] = {"policy": {}, "ppo": {}}
+ENV_OWNED = ("kind", "n_piles", "piles_draw", "max_piles", "feasibility", "max_steps", "robot", "terrain", "tfm")
+"""EnvConfig fields a run sets through TrainConfig (--env, --piles, --feasibility, --regime, ...), not `--set env.`."""
+
+
+def parse_overrides(items) -> dict[str, dict]:
+    """{"policy": {...}, "ppo": {...}, "env": {...}} from SECTION.FIELD=VALUE strings, values typed like the
+    field default. "env" sets the MDP's switches (EnvConfig fields other than ENV_OWNED): a run trains under
+    them and its checkpoints keep them (`checkpoint_env`), so evaluation uses the MDP the policy learned in."""
+    classes = {"policy": PolicyConfig, "ppo": PPOConfig, "env": EnvConfig}
+    out: dict[str, dict] = {name: {} for name in classes}
     for item in items:
         key, _, value = item.partition("=")
         section, _, name = key.partition(".")
         if section not in classes or not value:
-            raise SystemExit(f"--set {item!r}: expected policy.FIELD=VALUE or ppo.FIELD=VALUE")
+            raise SystemExit(f"--set {item!r}: expected policy.FIELD=VALUE, ppo.FIELD=VALUE or env.FIELD=VALUE")
         fields = {f.name: f for f in dataclasses.fields(classes[section])}
-        if name not in fields:
-            raise SystemExit(f"--set {item!r}: {classes[section].__name__} has no field {name!r}")
+        if name not in fields or (section == "env" and name in ENV_OWNED):
+            why = "is set by the run's own options" if name in ENV_OWNED else "has no such field"
+            raise SystemExit(f"--set {item!r}: {classes[section].__name__}.{name} {why}")
         default = getattr(classes[section](), name)
-        if isinstance(default, bool):
-            typed = value.lower() in ("1", "true", "yes")
-        elif isinstance(default, tuple):
-            typed = tuple(type(default[0])(x) for x in value.split(","))
-        else:
-            typed = type(default)(value)
+        try:
+            if isinstance(default, bool):
+                typed = value.lower() in ("1", "true", "yes")
+            elif isinstance(default, tuple):
+                typed = tuple(type(default[0])(x) for x in value.split(","))
+            else:
+                typed = type(default)(value)
+        except ValueError:
+            raise SystemExit(f"--set {item!r}: {value!r} is not a {type(default).__name__}") from None
         out[section][name] = typed
     return out
+
+
+def checkpoint_env(state: dict) -> dict:
+    """The MDP switches (`--set env.`) a checkpoint's run trained under, from its saved `extra` ({} before they
+    were saved: the defaults of the time, which is what every shipped policy before them trained with)."""
+    env = (state.get("extra") or {}).get("env") or {}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in env.items()}

@@ -57,7 +57,7 @@ import numpy as np
 
 from actors.episode import StepRecord
 from actors.mdp import STALL_MOVE
-from common.config import REGIMES, EnvConfig, env_piles, regime_robot
+from common.config import REGIMES, EnvConfig, checkpoint_env, env_piles, parse_overrides, regime_robot
 from common.terrain import KINDS
 from common.transition import FeasibilityResult, TransitionRequest
 from deploy.progress import fmt_eta
@@ -181,17 +181,25 @@ def aggregate(rows: Sequence[dict]) -> dict:
 
 
 # ----- running episodes ----------------------------------------------------------------------------------------
+def mdp_switches(checkpoint: str, overrides: dict | None = None) -> dict:
+    """The MDP switches an evaluation of `checkpoint` runs with: those its run trained under
+    (common.config.checkpoint_env), then `overrides` (`--set env.FIELD=VALUE`) on top."""
+    from common import checkpoint as ckpt
+
+    return {**checkpoint_env(ckpt.load(checkpoint)), **(overrides or {})}
+
+
 def build_context(checkpoint: str, env: str, piles: int, feasibility: str, max_steps: int,
-                  sample: bool = False, regime: str = "default") -> dict:
-    """MDP, checker, policy (deterministic unless `sample`) and (kinematic only) the full TFM of one evaluating
-    process."""
+                  sample: bool = False, regime: str = "default", switches: dict | None = None) -> dict:
+    """MDP (with the checkpoint's switches, then `switches`), checker, policy (deterministic unless `sample`) and
+    (kinematic only) the full TFM of one evaluating process."""
     from actors.env import make_checker
     from actors.episode import checkpoint_policy
     from actors.mdp import PileMDP
     from feasibility_workers.tfm import TFM
 
     cfg = EnvConfig(kind=env, feasibility=feasibility, max_steps=max_steps, robot=regime_robot(regime),
-                    **env_piles(piles))
+                    **env_piles(piles), **mdp_switches(checkpoint, switches))
     full_check = TFM(cfg.robot, cfg.tfm).check if feasibility == "kinematic" else None
     return {"mdp": PileMDP(cfg), "checker": make_checker(cfg), "full_check": full_check,
             "act": checkpoint_policy(checkpoint, deterministic=not sample), "max_steps": max_steps,
@@ -261,16 +269,18 @@ def validate(checkpoint: str, env: str, piles: int, episodes: int, feasibility: 
 
 def evaluate(checkpoint: str, env: str, piles: int = 600, episodes: int = 100, seed: int = 0,
              feasibility: str = "tfm", workers: int | None = None, max_steps: int = 300, *,
-             sample: bool = False, progress: bool = True, pool: bool | None = None, regime: str = "default") -> dict:
+             sample: bool = False, progress: bool = True, pool: bool | None = None, regime: str = "default",
+             switches: dict | None = None) -> dict:
     """Run the protocol; returns {"config", "episodes", "aggregate"}. `pool` None: a process pool iff
-    workers > 1 (True forces one, for tests)."""
+    workers > 1 (True forces one, for tests). `switches`: MDP switches over the checkpoint's own."""
     workers = min(workers or os.cpu_count() or 1, max(episodes, 1))
     checkpoint, counters = validate(checkpoint, env, piles, episodes, feasibility, workers, max_steps)
     regime_robot(regime)  # an unknown regime is refused before any process starts
     if episodes > SEED_STRIDE:
         print(f"[evaluate] warning: {episodes} episodes > {SEED_STRIDE}: reset seeds overlap with those of "
               f"seed {seed + 1}", file=sys.stderr)
-    args = (checkpoint, env, piles, feasibility, max_steps, sample, regime)
+    switches = mdp_switches(checkpoint, switches)
+    args = (checkpoint, env, piles, feasibility, max_steps, sample, regime, switches)
     tasks = [(seed, i) for i in range(episodes)]
     rows: list[dict] = []
     t0 = time.perf_counter()
@@ -300,7 +310,7 @@ def evaluate(checkpoint: str, env: str, piles: int = 600, episodes: int = 100, s
     config = {
         "checkpoint": os.path.abspath(checkpoint), "checkpoint_counters": counters, "env": env, "piles": piles,
         "episodes": episodes, "seed": seed, "feasibility": feasibility, "workers": workers,
-        "max_steps": max_steps, "deterministic": not sample, "regime": regime,
+        "max_steps": max_steps, "deterministic": not sample, "regime": regime, "mdp_switches": switches,
         "reset_seeds": f"{SEED_BASE} + {SEED_STRIDE} * seed + i",
         "wall_s": time.perf_counter() - t0,
     }
@@ -326,11 +336,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sample", action="store_true",
                     help="sample actions from the policy instead of the paper's deterministic mean (a supplement: "
                          "a deterministic policy repeats a rejected action while the state stays)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="env.FIELD=VALUE",
+                    help="MDP switches (EnvConfig fields) over those the checkpoint trained under, for an A/B, "
+                         "e.g. env.cramped_landing=0")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     a = ap.parse_args(argv)
     try:
+        over = parse_overrides(a.set)
+    except SystemExit as exc:  # its message names the bad item
+        ap.error(str(exc))
+    if over["policy"] or over["ppo"]:
+        ap.error("--set takes env.FIELD=VALUE only here (the policy is the checkpoint's)")
+    try:
         result = evaluate(a.checkpoint, a.env, a.piles, a.episodes, a.seed, a.feasibility, a.workers, a.max_steps,
-                          sample=a.sample, progress=not a.quiet, regime=a.regime)
+                          sample=a.sample, progress=not a.quiet, regime=a.regime, switches=over["env"])
     except (ValueError, FileNotFoundError) as exc:
         print(f"deploy.evaluate: error: {exc}", file=sys.stderr)
         return 2

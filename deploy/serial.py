@@ -125,7 +125,7 @@ def run(rc: RunConfig, args: argparse.Namespace | None = None) -> dict:
     plan = PlanView(rc.env())
 
     def save():
-        learner.save(ckpt_path, extra={"counters": dict(counters), "train": asdict(cfg)})
+        learner.save(ckpt_path, extra={"counters": dict(counters), "train": asdict(cfg), "env": rc.env_switches()})
 
     last: dict = {}
     t_start = time.perf_counter()

@@ -445,7 +445,8 @@ class LearnerProcess:
         """Write the checkpoint (atomically); a failure is logged and retried after the next update."""
         self.counters["wall"] = self.wall0 + time.monotonic() - self.t0
         try:
-            self.learner.save(self.ckpt_path, extra={"counters": dict(self.counters), "train": asdict(self.cfg)})
+            self.learner.save(self.ckpt_path, extra={"counters": dict(self.counters), "train": asdict(self.cfg),
+                                                    "env": self.rc.env_switches()})
         except (OSError, RuntimeError) as e:  # disk full, permissions, ...; torch wraps some write errors
             self.save_failures += 1
             print(f"[learner] checkpoint write failed ({self.save_failures} in a row), the previous one stays; "

@@ -73,3 +73,16 @@ def test_every_entry_point_has_generated_help(module, flags):
     out = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert all(f in out.stdout for f in flags), [f for f in flags if f not in out.stdout]
+
+
+def test_env_switches_reach_the_environment_and_bad_ones_are_refused():
+    """`--set env.FIELD=VALUE` sets an MDP switch of the run's environment (typed like the field); a field the
+    run's own flags own, an unknown one or a badly typed value stops the command line with its reason."""
+    rc = _parse(["--env", "E2", "--set", "env.stall_escape=false", "env.cramped_landing=0.25", "ppo.gamma=0.9"])
+    env = rc.env()
+    assert (env.kind, env.stall_escape, env.cramped_landing) == ("E2", False, 0.25)
+    assert rc.env_switches() == {"stall_escape": False, "cramped_landing": 0.25}
+    for bad, why in (("env.kind=E3", "set by the run's own options"), ("env.no_such=1", "no such field"),
+                     ("env.cramped_landing=far", "not a float"), ("gamma=0.9", "expected policy.FIELD")):
+        with pytest.raises(SystemExit, match=why):
+            _parse(["--set", bad])

@@ -229,3 +229,23 @@ def test_table2_prints_the_failure_taxonomy(checkpoint, tmp_path):
     assert row[2].split()[0] in ev.OUTCOMES and "%" in row[2]  # E1 with TFM
     assert row[3].strip() == "—"  # E1 without TFM: no checkpoint here
     assert any("E2 without TFM: no checkpoint" in n for n in result["notes"])
+
+
+def test_the_mdp_switches_a_checkpoint_trained_under_apply_and_set_overrides_them(checkpoint, tmp_path):
+    """A checkpoint keeps the `--set env.` switches of its run (extra["env"]); evaluation builds its MDP with them
+    (a policy is judged in the MDP it learned in), `--set env.FIELD=VALUE` overrides one for an A/B, and the
+    result's config says which were used. A checkpoint saved before switches were kept evaluates with the
+    defaults."""
+    from common import checkpoint as ckpt
+
+    state = ckpt.load(checkpoint)
+    assert ev.mdp_switches(checkpoint) == {}
+    state["extra"] = {**state.get("extra", {}), "env": {"count_stalls": False, "cramped_landing": 0.25}}
+    path = str(tmp_path / "switched.pt")
+    ckpt.save_atomic(state, path)
+    ctx = ev.build_context(path, "E1", 400, "kinematic", 300)
+    assert (ctx["mdp"].cfg.count_stalls, ctx["mdp"].cfg.cramped_landing) == (False, 0.25)
+    out = tmp_path / "r.json"
+    assert ev.main(["--checkpoint", path, "--env", "E1", "--piles", "400", "--episodes", "1", "--workers", "1",
+                    "--feasibility", "kinematic", "--quiet", "--out", str(out), "--set", "env.cramped_landing=0"]) == 0
+    assert json.loads(out.read_text())["config"]["mdp_switches"] == {"count_stalls": False, "cramped_landing": 0.0}
