@@ -27,7 +27,7 @@ from tensordict import TensorDictBase
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from common.config import PolicyConfig, PPOConfig, config_from_dict
+from common.config import PolicyConfig, PPOConfig, checkpoint_env, config_from_dict
 from common.policy import (OBS_KEYS, enable_field_cache, export_actor_weights, load_actor_weights, make_actor,
                            make_critic)
 from common import checkpoint as ckpt
@@ -280,11 +280,17 @@ def open_run(rc, run_dir: str, who: str) -> tuple["PPOLearner", dict]:
     if rc.train.resume and not os.path.exists(path):
         print(f"[{who}] --resume: no {path}, starting a new run", flush=True)
     elif rc.train.resume:
-        counters.update(learner.load(path).get("counters", {}))
+        extra = learner.load(path)
+        saved = checkpoint_env({"extra": extra})
+        if saved != rc.env_switches():
+            raise ValueError(f"--resume: {path} was trained under the MDP switches {saved}, this run sets "
+                             f"{rc.env_switches()}; a run keeps its MDP (--set env. as before, or a new --name)")
+        counters.update(extra.get("counters", {}))
         counters["run"] = int(counters["run"]) + 1
         print(f"[{who}] resumed {path}: update {learner.updates}, {counters['env_steps']} env steps", flush=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump({"train": asdict(rc.train), "policy": asdict(learner.policy_cfg), "ppo": asdict(learner.cfg),
+                   "env": rc.env_switches(),
                    "distributed": {"run": rc.bus.run, "max_policy_lag": rc.train.max_policy_lag}}, f, indent=1)
     return learner, counters
 

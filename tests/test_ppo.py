@@ -115,3 +115,24 @@ def test_exported_weights_reproduce_the_learner_policy(batches):
     torch.testing.assert_close(
         action_distribution_params(actor, td)[0], action_distribution_params(learner.actor, td)[0]
     )
+
+
+def test_a_resumed_run_keeps_the_mdp_switches_it_trained_under(tmp_path):
+    """open_run: --resume continues a checkpoint only under the `--set env.` switches it was trained with (they
+    are in its extra and in config.json); other switches are refused with both named, not mixed into one run."""
+    import dataclasses
+    import json
+
+    from common.config import RunConfig
+    from learner.ppo import open_run
+
+    base = RunConfig(overrides=("env.cramped_landing=0.25",))
+    rc = dataclasses.replace(base, train=dataclasses.replace(base.train, resume=True))
+    learner, _ = open_run(rc, str(tmp_path), "test")
+    assert json.loads((tmp_path / "config.json").read_text())["env"] == {"cramped_landing": 0.25}
+    learner.save(tmp_path / "checkpoint.pt", extra={"counters": {"env_steps": 7}, "env": rc.env_switches()})
+    _, counters = open_run(rc, str(tmp_path), "test")
+    assert counters["env_steps"] == 7 and counters["run"] == 1
+    for other in ((), ("env.cramped_landing=0",)):
+        with pytest.raises(ValueError, match="cramped_landing"):
+            open_run(dataclasses.replace(rc, overrides=other), str(tmp_path), "test")
