@@ -311,6 +311,17 @@ def _cpu(children: list[Child]) -> dict[str, float]:
 def main(argv=None) -> int:
     a = parse_args(argv)
     run_dir = a.run_dir
+    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
+    if a.rc.train.resume and os.path.exists(ckpt_path):  # refused once here, not by a learner restarted in a loop
+        from learner.ppo import resume_conflict
+
+        try:
+            why = resume_conflict(a.rc, ckpt_path)
+        except Exception as e:  # noqa: BLE001 - not a checkpoint this learner could load either
+            why = f"--resume: cannot read {ckpt_path} ({type(e).__name__}: {e})"
+        if why:
+            print(f"deploy.local: error: {why}", file=sys.stderr)
+            return 2
     os.makedirs(run_dir, exist_ok=True)
     endpoint = a.endpoint = a.endpoint or free_endpoint()
     a.run_file = os.path.join(run_dir, "run.json")

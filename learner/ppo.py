@@ -265,6 +265,19 @@ class PPOLearner:
         return learner, learner.load_state_dict(state)
 
 
+def resume_conflict(rc, path) -> str | None:
+    """Why the run `rc` cannot continue the checkpoint at `path` (its policy config or the MDP switches it was
+    trained under differ from the run's), or None. deploy.local asks before it starts any process."""
+    state = ckpt.load(path)
+    if state["config"]["policy"] != asdict(rc.policy()):
+        return f"--resume: {path} has policy config {state['config']['policy']}, this run {asdict(rc.policy())}"
+    saved = checkpoint_env(state)
+    if saved != rc.env_switches():
+        return (f"--resume: {path} was trained under the MDP switches {saved}, this run sets {rc.env_switches()}; "
+                f"a run keeps its MDP (--set env. as before, or a new --name)")
+    return None
+
+
 def open_run(rc, run_dir: str, who: str) -> tuple["PPOLearner", dict]:
     """The learner of a training run directory (deploy.serial and learner.learner alike): built from the
     RunConfig's policy and PPO settings, resumed from <run_dir>/checkpoint.pt when train.resume is set and the
@@ -280,12 +293,10 @@ def open_run(rc, run_dir: str, who: str) -> tuple["PPOLearner", dict]:
     if rc.train.resume and not os.path.exists(path):
         print(f"[{who}] --resume: no {path}, starting a new run", flush=True)
     elif rc.train.resume:
-        extra = learner.load(path)
-        saved = checkpoint_env({"extra": extra})
-        if saved != rc.env_switches():
-            raise ValueError(f"--resume: {path} was trained under the MDP switches {saved}, this run sets "
-                             f"{rc.env_switches()}; a run keeps its MDP (--set env. as before, or a new --name)")
-        counters.update(extra.get("counters", {}))
+        why = resume_conflict(rc, path)
+        if why:
+            raise ValueError(why)
+        counters.update(learner.load(path).get("counters", {}))
         counters["run"] = int(counters["run"]) + 1
         print(f"[{who}] resumed {path}: update {learner.updates}, {counters['env_steps']} env steps", flush=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:

@@ -266,3 +266,20 @@ def test_ctrl_c_on_the_terminal_stops_in_order(tmp_path):
     assert summary["reason"] == "interrupted" and summary["learner_state"] == "stopped", run.output
     assert all(c["exit_code"] == 0 for c in summary["children"].values()), summary["children"]
     assert (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_resume_under_other_mdp_switches_is_refused_before_anything_starts(tmp_path):
+    """deploy.local --resume on a checkpoint trained under other `--set env.` switches (or an unreadable one)
+    exits 2 naming the conflict, before the router or any child starts (not a learner restarted in a loop)."""
+    from common.config import PolicyConfig, PPOConfig
+    from learner.ppo import PPOLearner
+
+    run = tmp_path / "run"
+    run.mkdir()
+    PPOLearner(PolicyConfig(), PPOConfig()).save(run / "checkpoint.pt", extra={"env": {"cramped_landing": 0.25}})
+    r = _cli("deploy.local", "--logdir", str(tmp_path), "--name", "run", "--resume")
+    assert r.returncode == 2 and "MDP switches {'cramped_landing': 0.25}" in r.stderr, r.stderr
+    assert not (run / "logs").exists() and not (run / "run.json").exists()
+    (run / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    r = _cli("deploy.local", "--logdir", str(tmp_path), "--name", "run", "--resume", "--set", "env.cramped_landing=0.25")
+    assert r.returncode == 2 and "cannot read" in r.stderr, r.stderr
