@@ -150,7 +150,7 @@ class PileMDP:
             feet = terrain.piles[self.candidates(terrain, np.arange(6), com, euler, 1)[:, 0]]
             euler = plane_attitude(feet[legs])
             com = self._centre_stance(com, euler, feet[legs], legs)
-        if np.any(np.abs(robot.box_coords(legs, feet[legs], com, euler)) > 1.0):
+        if not robot.reachable(legs, feet[legs], com, euler).all():
             return None
         return com, euler, feet
 
@@ -240,8 +240,8 @@ class PileMDP:
         """The n_p candidates of each swing leg at a pose and whether each lies inside the leg's box there."""
         n_p = self.cfg.n_candidates
         cands = self.candidates(terrain, legs, com, euler, n_p)
-        u = self.robot.box_coords(np.repeat(legs, n_p), terrain.piles[cands.ravel()], com, euler)
-        return cands, np.all(np.abs(u) <= 1.0, axis=1).reshape(cands.shape)
+        inside = self.robot.reachable(np.repeat(legs, n_p), terrain.piles[cands.ravel()], com, euler)
+        return cands, inside.reshape(cands.shape)
 
     def _candidates_intended(self, terrain: Terrain, legs, com, euler, state: State, intended: np.ndarray):
         """EnvConfig.selector_ranking "intended": the n_p candidates, ranked first by whether they lie inside the
@@ -251,16 +251,16 @@ class PileMDP:
         pool = self.candidates(terrain, legs, com, euler, 3 * n_p)
         n = pool.shape[1]  # fewer on a field of fewer piles
         rows, flat = np.arange(len(legs))[:, None], terrain.piles[pool.ravel()]
-        inside = np.all(np.abs(self.robot.box_coords(np.repeat(legs, n), flat, com, euler)) <= 1.0, axis=1)
+        inside = self.robot.reachable(np.repeat(legs, n), flat, com, euler)
         com_i, euler_i = state.com + intended[:3], state.euler + np.array([intended[3], intended[4], 0.0])
-        there = np.abs(self.robot.box_coords(np.repeat(legs, n), flat, com_i, euler_i)).max(axis=1)
+        there = self.robot.box_metric(np.repeat(legs, n), flat, com_i, euler_i)
         order = np.lexsort((there.reshape(pool.shape), ~inside.reshape(pool.shape)), axis=1)[:, :n_p]
         return pool[rows, order], inside.reshape(pool.shape)[rows, order]
 
     def _stance_fraction(self, state: State, d: np.ndarray, base: np.ndarray | None = None) -> float:
-        """The largest t in [0, 1] (bisection, 1/2^STANCE_BISECTIONS) with the stance feet inside their boxes
-        at the pose moved by base + t·d (see EnvConfig.stance_projection); the pose moved by `base` (default: the
-        current pose) is inside."""
+        """The largest t in [0, 1] (bisection, 1/2^STANCE_BISECTIONS) with every stance foot inside one box of
+        its leg at both the current pose and the pose moved by base + t·d (see EnvConfig.stance_projection; the
+        endpoint check's stance rows); the pose moved by `base` (default: the current pose) passes."""
         legs, feet = state.stance_legs, state.feet[state.stance_legs]
         base = np.zeros(5) if base is None else base
 
@@ -268,7 +268,7 @@ class PileMDP:
             m = base + t * d
             com = state.com + m[:3]
             euler = state.euler + np.array([m[3], m[4], 0.0])
-            return bool(np.all(np.abs(self.robot.box_coords(legs, feet, com, euler)) <= 1.0))
+            return bool(np.all(self.robot.common_box(legs, feet, state.com, state.euler, com, euler) >= 0))
 
         if inside(1.0):
             return 1.0
@@ -290,8 +290,9 @@ class PileMDP:
         rest[:3] = (1.0 - t) * d[:3]  # the attitude change stays shortened
         for _ in range(2):
             euler = state.euler + np.array([move[3], move[4], 0.0])
-            u = self.robot.box_coords(legs, feet, state.com + move[:3], euler)  # (3, 3)
-            jac = -(self.robot._box_lin[legs] @ euler_to_matrix(euler).T)  # ∂u/∂com, (3, 3, 3)
+            boxes = np.maximum(self.robot.common_box(legs, feet, state.com, state.euler, state.com + move[:3], euler), 0)
+            u = self.robot.box_coords(legs, feet, state.com + move[:3], euler, boxes)  # (3, 3), in the box kept
+            jac = -(self.robot._lin_all[boxes * 6 + legs] @ euler_to_matrix(euler).T)  # ∂u/∂com, (3, 3, 3)
             du = jac @ rest[:3]
             binding = (np.abs(u) > 1.0 - SLIDE_FACE) & (np.sign(u) * du > 0)
             if not binding.any():
@@ -323,8 +324,8 @@ class PileMDP:
         rows = np.arange(len(legs))[:, None]  # fancy indexing: take_along_axis without its per-call overhead
         idx = idx[rows, np.lexsort((idx, d[rows, idx]))]  # by distance, ties by index
         if box:
-            u = self.robot.box_coords(np.repeat(legs, k), terrain.piles[idx.ravel()], com, euler)
-            idx = idx[rows, np.argsort(np.abs(u).max(axis=1).reshape(len(legs), k), axis=1, kind="stable")]
+            u = self.robot.box_metric(np.repeat(legs, k), terrain.piles[idx.ravel()], com, euler)
+            idx = idx[rows, np.argsort(u.reshape(len(legs), k), axis=1, kind="stable")]
         idx = idx[:, :n]
         return idx[0] if one else idx
 

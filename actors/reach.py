@@ -7,8 +7,9 @@ candidate body moves at once, which moves keep the stance feet inside their boxe
 at least one pile inside every swing leg's box at the end pose. `PileMDP` uses it to repair a move that fails
 (EnvConfig.reach_projection); bench.reach uses it to measure the ceiling of a terrain (how often no move works).
 
-All checks are the endpoint rows of the TFM (feasibility_workers.tfm.endpoint_check) evaluated for many poses
-in one vectorised pass; the TFM still decides every proposal.
+All checks are the endpoint rows of the TFM (feasibility_workers.tfm.endpoint_check: with RobotConfig.box_count
+> 1 a stance foot must stay in one box of its leg, a swing foot lie in any) evaluated for many poses in one
+vectorised pass; the TFM still decides every proposal.
 """
 
 from __future__ import annotations
@@ -42,34 +43,42 @@ class ReachSearch:
         gx, gy, gz = np.meshgrid(GRID_XY, GRID_XY, GRID_Z, indexing="ij")
         self.grid = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)  # (G, 3) action units
 
-    def ok(self, terrain: Terrain, stance_legs, stance_feet, swing_legs, pools, com, euler) -> np.ndarray:
-        """(M,) bool for poses com (M, 3) at one attitude `euler` (3,): stance feet inside their boxes, CoM in the
-        field, every swing leg with a pile of its pool (pools (3, K) pile indices) inside its box.
+    def ok(self, terrain: Terrain, stance_legs, stance_feet, holding, swing_legs, pools, com, euler) -> np.ndarray:
+        """(M,) bool for poses com (M, 3) at one attitude `euler` (3,): every stance foot inside one of the boxes
+        `holding` (n_boxes, 3) says hold it now, CoM in the field, every swing leg with a pile of its pool
+        (pools (3, K) pile indices) inside some box.
 
         At a fixed attitude a box coordinate is affine in the CoM, u = A p − A r − o with A = B R_leg Rᵀ, so all
         poses cost one broadcast subtraction."""
         r_t = euler_to_matrix(euler).T
-        good = np.all(self._inside(stance_legs, np.asarray(stance_feet)[:, None], com, r_t), axis=0)[0]
-        return good & self._swing_ok(terrain, swing_legs, pools, com, r_t)
+        kept = self._inside(stance_legs, np.asarray(stance_feet)[:, None], com, r_t)[:, :, 0] & holding[..., None]
+        return np.all(kept.any(axis=0), axis=0) & self._swing_ok(terrain, swing_legs, pools, com, r_t)
 
     def _inside(self, legs, feet, com, r_t) -> np.ndarray:
-        """(L, O, M) bool: foot o of leg l (feet (L, O, 3)) inside the leg's box at pose m (com (M, 3))."""
-        a = self.robot._box_lin[legs] @ r_t  # (L, 3, 3)
-        ap = np.einsum("lab,lob->loa", a, feet) - self.robot._box_off[legs][:, None]  # (L, O, 3)
-        ar = np.einsum("lab,mb->lma", a, com)  # (L, M, 3)
-        return np.all(np.abs(ap[:, :, None] - ar[:, None]) <= 1.0, axis=-1)
+        """(n_boxes, L, O, M) bool: foot o of leg l (feet (L, O, 3)) inside box b of the leg at pose m
+        (com (M, 3))."""
+        rows = (np.arange(self.robot.n_boxes)[:, None] * 6 + np.asarray(legs)[None]).ravel()  # box-major
+        a = self.robot._lin_all[rows] @ r_t  # (B·L, 3, 3)
+        feet = np.tile(np.asarray(feet), (self.robot.n_boxes, 1, 1))
+        ap = np.einsum("lab,lob->loa", a, feet) - self.robot._off_all[rows][:, None]  # (B·L, O, 3)
+        ar = np.einsum("lab,mb->lma", a, com)  # (B·L, M, 3)
+        inside = np.all(np.abs(ap[:, :, None] - ar[:, None]) <= 1.0, axis=-1)
+        return inside.reshape(self.robot.n_boxes, len(legs), *inside.shape[1:])
 
     def _swing_ok(self, terrain: Terrain, swing_legs, pools, com, r_t) -> np.ndarray:
-        """(M,) bool: CoM in the field and every swing leg with a pile of its pool inside its box."""
-        a_sw = self.robot._box_lin[swing_legs] @ r_t
-        ap = np.einsum("lab,lkb->lka", a_sw, terrain.piles[pools]) - self.robot._box_off[swing_legs][:, None]
-        ar = np.einsum("lab,mb->mla", a_sw, com)  # (M, 3, 3)
-        lo, hi = ar.min(axis=0), ar.max(axis=0)  # a pile outside [lo − 1, hi + 1] is inside at no pose
+        """(M,) bool: CoM in the field and every swing leg with a pile of its pool inside some box."""
         x0, x1, y0, y1 = terrain.bounds
         good = (com[:, 0] >= x0) & (com[:, 0] <= x1) & (com[:, 1] >= y0) & (com[:, 1] <= y1)
-        for leg in range(len(swing_legs)):
-            near = ap[leg][np.all((ap[leg] >= lo[leg] - 1.0) & (ap[leg] <= hi[leg] + 1.0), axis=1)]  # (K', 3)
-            good &= np.any(np.all(np.abs(near[None] - ar[:, leg, None, :]) <= 1.0, axis=-1), axis=-1)
+        for leg, pool in zip(swing_legs, pools):
+            some = np.zeros(len(com), dtype=bool)
+            for b in range(self.robot.n_boxes):
+                a = self.robot._lin_all[b * 6 + leg] @ r_t
+                ap = terrain.piles[pool] @ a.T - self.robot._off_all[b * 6 + leg]  # (K, 3)
+                ar = com @ a.T  # (M, 3)
+                lo, hi = ar.min(axis=0), ar.max(axis=0)  # a pile outside [lo − 1, hi + 1] is inside at no pose
+                near = ap[np.all((ap >= lo - 1.0) & (ap <= hi + 1.0), axis=1)]  # (K', 3)
+                some |= np.any(np.all(np.abs(near[None] - ar[:, None]) <= 1.0, axis=-1), axis=-1)
+            good &= some
         return good
 
     def pools(self, terrain: Terrain, swing_legs, com, euler) -> np.ndarray:
@@ -116,7 +125,10 @@ class ReachSearch:
             return None
         n = max(len(o) for o in options)
         feet = np.stack([terrain.piles[np.pad(o, (0, n - len(o)), mode="edge")] for o in options])  # (3, n, 3)
-        inside = self._inside(state.swing_legs, feet, poses, r_t) & swing_ok  # (3, n, G)
+        legs = np.repeat(state.swing_legs, n)
+        landed = np.abs(self.robot.box_coords_all(legs, feet.reshape(-1, 3), com, euler)).max(axis=-1) <= 1.0
+        kept = self._inside(state.swing_legs, feet, poses, r_t) & landed.reshape(-1, 3, n)[..., None]
+        inside = kept.any(axis=0) & swing_ok  # (3, n, G): in one box at the landing and after the next move
         ok = inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]  # (n, n, n, G)
         floor = 0.1 * float(np.min(np.diff(GRID_XY))) * float(self.scale[0])
         for gain in gains:  # along the direction first, else the longest move at all
@@ -130,11 +142,13 @@ class ReachSearch:
         """(M,) bool of `ok` for the state moved by each of moves (M, 5)."""
         pools = self.pools(terrain, state.swing_legs, state.com, state.euler)
         stance_feet = state.feet[state.stance_legs]
+        holding = np.abs(self.robot.box_coords_all(state.stance_legs, stance_feet, state.com, state.euler)
+                         ).max(axis=-1) <= 1.0  # (n_boxes, 3)
         out = np.zeros(len(moves), dtype=bool)
         attitudes, group = np.unique(moves[:, 3:5], axis=0, return_inverse=True)
         for g, att in enumerate(attitudes):  # a handful: the shrunk moves' and the grid's two
             rows = np.flatnonzero(group.ravel() == g)
             euler = state.euler + np.array([att[0], att[1], 0.0])
-            out[rows] = self.ok(terrain, state.stance_legs, stance_feet, state.swing_legs, pools,
+            out[rows] = self.ok(terrain, state.stance_legs, stance_feet, holding, state.swing_legs, pools,
                                 state.com[None] + moves[rows, :3], euler)
         return out

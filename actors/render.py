@@ -17,7 +17,7 @@ import numpy as np
 
 from actors.episode import StepRecord, checkpoint_policy, greedy_policy, random_policy, record_episode
 from actors.mdp import BOUNDARY, PileMDP
-from common.config import EnvConfig, checkpoint_env
+from common.config import EnvConfig, checkpoint_env, with_switches
 from common.robot import euler_to_matrix
 
 LEG_COLOURS = ("tab:red", "tab:orange", "tab:olive", "tab:green", "tab:cyan", "tab:purple")
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
         from common import checkpoint as ckpt
 
         switches = checkpoint_env(ckpt.load(args.policy))
-    cfg = EnvConfig(kind=args.env, n_piles=args.piles, feasibility=args.feasibility, **switches)
+    cfg = with_switches(EnvConfig(kind=args.env, n_piles=args.piles, feasibility=args.feasibility), switches)
     mdp = PileMDP(cfg)
     checker = make_checker(cfg)
     if args.policy == "random":

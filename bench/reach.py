@@ -1,7 +1,7 @@
 """The reachability ceiling of each Table 2 cell, before any training (`python -m bench.reach`).
 
     python -m bench.reach [--cells E1:600,E2:400,...] [--poses 200] [--episodes 40] [--seed 7]
-                          [--box-min-height 0.04] [--no-stall-escape] [--no-cramped-landing]
+                          [--box-min-height 0.04] [--box-count 1] [--no-stall-escape] [--no-cramped-landing]
                           [--out reach.json]
 
 For every cell (terrain, Np), on fresh reset poses (seeds disjoint from evaluation and training):
@@ -52,9 +52,9 @@ def pose_stats(mdp: PileMDP, seeds) -> dict:
         st = mdp.reset(int(s))
         terrain = st.episode.terrain
         pools = mdp.reach.pools(terrain, st.swing_legs, st.com, st.euler)
-        inside = mdp.robot.box_coords(np.repeat(st.swing_legs, pools.shape[1]), terrain.piles[pools.ravel()],
-                                      st.com, st.euler)
-        per_leg = np.all(np.abs(inside) <= 1.0, axis=1).reshape(pools.shape).sum(axis=1)
+        inside = mdp.robot.reachable(np.repeat(st.swing_legs, pools.shape[1]), terrain.piles[pools.ravel()],
+                                     st.com, st.euler)
+        per_leg = inside.reshape(pools.shape).sum(axis=1)
         piles.extend(per_leg.tolist())
         zero += bool(np.all(per_leg > 0))
         some += mdp.reach.repair(terrain, st, np.zeros(5)) is not None
@@ -98,16 +98,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=300, help="walker episode cap")
     ap.add_argument("--box-min-height", type=float, default=RobotConfig().box_min_height,
                     help="RobotConfig.box_min_height of the kinematic box (m; default %(default)s)")
+    ap.add_argument("--box-count", type=int, default=RobotConfig().box_count,
+                    help="RobotConfig.box_count, kinematic boxes per leg (default %(default)s)")
     ap.add_argument("--no-stall-escape", action="store_true",
                     help="EnvConfig.stall_escape off (a body boxed in by its stance feet steps in place)")
     ap.add_argument("--no-cramped-landing", action="store_true",
                     help="EnvConfig.cramped_landing 0 (a body whose move is cut lands where the selectors say)")
     ap.add_argument("--out", default="", help="also write the JSON here")
     a = ap.parse_args(argv)
-    robot = RobotConfig(box_min_height=a.box_min_height)
+    robot = RobotConfig(box_min_height=a.box_min_height, box_count=a.box_count)
     switches = {"stall_escape": not a.no_stall_escape,
                 "cramped_landing": 0.0 if a.no_cramped_landing else EnvConfig().cramped_landing}
-    out = {"box_min_height": a.box_min_height, **switches, "cells": {}}
+    out = {"box_min_height": a.box_min_height, "box_count": a.box_count, **switches, "cells": {}}
     for cell in a.cells.split(","):
         kind, _, n = cell.partition(":")
         t0 = time.perf_counter()

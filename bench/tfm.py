@@ -61,9 +61,9 @@ def in_box_candidates(mdp: PileMDP, state, action: np.ndarray) -> list[list[int]
         prop = mdp.propose(state, a)
         if prop.request is None:
             return good
-        coords = mdp.robot.box_coords(legs, prop.request.swing_feet, prop.com, prop.euler)
+        inside = mdp.robot.reachable(legs, prop.request.swing_feet, prop.com, prop.euler)
         for j in range(3):
-            if np.all(np.abs(coords[j]) <= 1.0):
+            if inside[j]:
                 good[j].append(k)
     return good
 

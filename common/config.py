@@ -61,6 +61,16 @@ class RobotConfig:
     """The box is the one with the largest horizontal footprint among those at least this tall. The volume-optimal
     box (54 mm tall) is 40 mm deep radially; 40 mm of height still covers an E3 stair rise (25 mm) plus body tilt,
     and the rest goes to the footprint, which sets the step length and how many piles a foot can choose from."""
+    box_count: int = 1
+    """Kinematic boxes per leg (issue 16), every point of each reachable by IK. 1: eq. (7)'s one box (above).
+    More: the first box, then each further one the box at least box_min_height tall, overlapping the first's
+    height interval, that adds the most volume to the union of those before (common.robot._kinematic_boxes). A
+    foot is reachable if it lies in any box; a stance foot keeps, for the whole transition, the first box that
+    holds it at both ends (eq. 7 with a box chosen per leg; the TFM's stance rows along the horizon use it). The
+    one box holds ~20 % of the piles a leg reaches by IK. Piles inside a swing leg's box(es) at 150 reset poses,
+    with 1, 2, 3 boxes: E2/400 1.41, 1.99, 2.48 (every swing leg has one at 53, 71, 87 % of the poses), E1/400
+    2.43, 2.43, 3.08; by exact IK 7.3 and 7.8 (100 poses). Set per run with `--set env.robot.box_count=3`
+    (kept in the checkpoint, like the MDP switches)."""
 
 
 REGIMES: dict[str, dict] = {
@@ -484,8 +494,9 @@ class RunConfig:
         with one robot and one TFM configuration)."""
         t = self.train
         over = {"max_steps": t.max_episode_steps} if t.max_episode_steps else {}
-        return EnvConfig(kind=t.env, feasibility=t.feasibility, tfm=TFMConfig(certificate=t.certificate),
-                         robot=regime_robot(t.regime), **env_piles(t.piles), **over, **self.env_switches())
+        return with_switches(EnvConfig(kind=t.env, feasibility=t.feasibility, tfm=TFMConfig(certificate=t.certificate),
+                                       robot=regime_robot(t.regime), **env_piles(t.piles), **over),
+                             self.env_switches())
 
     def env_switches(self) -> dict:
         """The `--set env.FIELD=VALUE` MDP switches of the run (saved with its checkpoints)."""
@@ -561,8 +572,9 @@ ENV_OWNED = ("kind", "n_piles", "piles_draw", "max_piles", "feasibility", "max_s
 
 def parse_overrides(items) -> dict[str, dict]:
     """{"policy": {...}, "ppo": {...}, "env": {...}} from SECTION.FIELD=VALUE strings, values typed like the
-    field default. "env" sets the MDP's switches (EnvConfig fields other than ENV_OWNED): a run trains under
-    them and its checkpoints keep them (`checkpoint_env`), so evaluation uses the MDP the policy learned in."""
+    field default. "env" sets the MDP's switches (EnvConfig fields other than ENV_OWNED, and the robot model's
+    scalar fields as "robot.FIELD", on top of --regime's robot): a run trains under them and its checkpoints keep
+    them (`checkpoint_env`), so evaluation uses the MDP the policy learned in (`with_switches`)."""
     classes = {"policy": PolicyConfig, "ppo": PPOConfig, "env": EnvConfig}
     out: dict[str, dict] = {name: {} for name in classes}
     for item in items:
@@ -570,11 +582,16 @@ def parse_overrides(items) -> dict[str, dict]:
         section, _, name = key.partition(".")
         if section not in classes or not value:
             raise SystemExit(f"--set {item!r}: expected policy.FIELD=VALUE, ppo.FIELD=VALUE or env.FIELD=VALUE")
-        fields = {f.name: f for f in dataclasses.fields(classes[section])}
-        if name not in fields or (section == "env" and name in ENV_OWNED):
-            why = "is set by the run's own options" if name in ENV_OWNED else "has no such field"
-            raise SystemExit(f"--set {item!r}: {classes[section].__name__}.{name} {why}")
-        default = getattr(classes[section](), name)
+        cls, attr = classes[section], name
+        if section == "env" and name.startswith("robot."):
+            cls, attr = RobotConfig, name[len("robot."):]
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        default = getattr(cls(), attr, None)
+        if attr not in fields or (cls is EnvConfig and attr in ENV_OWNED) or (
+                cls is RobotConfig and not isinstance(default, (int, float))):
+            why = ("is set by the run's own options" if cls is EnvConfig and attr in ENV_OWNED else
+                   "has no such field" if attr not in fields else "is not a scalar")
+            raise SystemExit(f"--set {item!r}: {cls.__name__}.{attr} {why}")
         try:
             if isinstance(default, bool):
                 typed = value.lower() in ("1", "true", "yes")
@@ -586,6 +603,13 @@ def parse_overrides(items) -> dict[str, dict]:
             raise SystemExit(f"--set {item!r}: {value!r} is not a {type(default).__name__}") from None
         out[section][name] = typed
     return out
+
+
+def with_switches(cfg: "EnvConfig", switches: dict) -> "EnvConfig":
+    """`cfg` under MDP switches ({field: value}, "robot.FIELD" keys for the robot model; `parse_overrides`)."""
+    robot = {k[len("robot."):]: v for k, v in switches.items() if k.startswith("robot.")}
+    plain = {k: v for k, v in switches.items() if not k.startswith("robot.")}
+    return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, **robot), **plain)
 
 
 def checkpoint_env(state: dict) -> dict:

@@ -11,10 +11,12 @@ Keys and shapes (P = max_piles, L = n_local, batch dims in front):
 - "field_id"   (1,)   int64    identifies the pile field; equal for all frames of an episode, so the learner can
                                encode each distinct field once per minibatch.
 - "local_idx"  (3, L) int64    for each swing leg (order TRIPODS[1 - c]), the L piles nearest to its box centre
-                               at the current pose, nearest first.
+                               at the current pose, nearest first (with RobotConfig.box_count > 1: ranked by the
+                               nearest of its boxes, `Hexapod.box_metric`).
 - "local_rel"  (3, L, 3) float32  those piles in the leg's box coordinates at the current pose (leg frame, relative
                                to the box centre, divided by the box half-size: inside the box iff all |.| ≤ 1),
-                               the frame in which eq. (7) is simplest to learn.
+                               the frame in which eq. (7) is simplest to learn. Always the principal box (box 0):
+                               further boxes are fixed regions of this frame.
 - "proprio"    (PROPRIO_DIM,) float32, the concatenation of PROPRIO_LAYOUT in order.
 """
 

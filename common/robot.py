@@ -13,6 +13,7 @@ into leg i's frame is R_Z(-α_i), which is what we use.
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 
 import numpy as np
@@ -71,12 +72,18 @@ class Hexapod:
         self.link_lengths = np.array([c.coxa, c.femur, c.tibia])
         # Body→leg rotations R_z(-α_i) (6, 3, 3) and their inverses.
         self.leg_rot = np.stack([rot_z(-a) for a in self.hip_yaw])
-        center_leg, self.box_half = _kinematic_box(c)
-        self.box_center_leg = center_leg
-        self.box_center = self.hip_position + np.einsum("iba,b->ia", self.leg_rot, center_leg)
-        # box_coords as one affine map per leg of the body-frame foot: (leg_rot b − leg_rot c) / half
-        self._box_lin = self.leg_rot / self.box_half[None, :, None]  # (6, 3, 3), rows scaled
-        self._box_off = np.einsum("kab,kb->ka", self._box_lin, self.box_center)  # (6, 3)
+        centers_leg, halves = _kinematic_boxes(c)  # (B, 3) each: RobotConfig.box_count boxes, the first principal
+        self.n_boxes = len(halves)
+        self.boxes_center_leg, self.boxes_half = centers_leg, halves
+        # box b of leg l is row b·6 + l of the stacked arrays below ("virtual legs"), so every box test is one pass
+        self._centers_all = (self.hip_position[None] + np.einsum("iba,kb->kia", self.leg_rot, centers_leg)).reshape(-1, 3)
+        self._halves_all = np.repeat(halves, 6, axis=0)  # (B·6, 3)
+        self._lin_all = np.tile(self.leg_rot, (self.n_boxes, 1, 1)) / self._halves_all[:, :, None]  # rows scaled
+        self._off_all = np.einsum("kab,kb->ka", self._lin_all, self._centers_all)  # (B·6, 3)
+        # the principal box (box 0), which the observation, the reset pose and the candidate pools are relative to
+        self.box_center_leg, self.box_half = centers_leg[0], halves[0]
+        self.box_center = self._centers_all[:6]
+        self._box_lin, self._box_off = self._lin_all[:6], self._off_all[:6]
 
     # ----- single-leg kinematics -------------------------------------------------------------------------------
     def fk_leg(self, q) -> np.ndarray:
@@ -102,19 +109,47 @@ class Hexapod:
         return q if bool(ok) else None
 
     # ----- kinematic boxes (eq. 7) -----------------------------------------------------------------------------
-    def box_coords(self, legs, feet_world, com, euler) -> np.ndarray:
-        """Position of each foot relative to its box centre, in its leg frame, divided by the half-size.
+    def box_coords(self, legs, feet_world, com, euler, box=0) -> np.ndarray:
+        """Position of each foot relative to the centre of box `box` (an index, or one per foot) of its leg, in
+        the leg frame, divided by the half-size.
 
-        legs (k,), feet_world (k, 3) → (k, 3); the foot is inside its box iff every |entry| ≤ 1.
+        legs (k,), feet_world (k, 3) → (k, 3); the foot is inside that box iff every |entry| ≤ 1.
         """
-        legs = np.asarray(legs)
+        rows = np.asarray(box) * 6 + np.asarray(legs)
         r_wb = euler_to_matrix(euler)
         body = (np.asarray(feet_world, dtype=float) - np.asarray(com, dtype=float)) @ r_wb  # R^T (p - r)
-        return np.einsum("kab,kb->ka", self._box_lin[legs], body) - self._box_off[legs]
+        return np.einsum("kab,kb->ka", self._lin_all[rows], body) - self._off_all[rows]
+
+    def box_coords_all(self, legs, feet_world, com, euler) -> np.ndarray:
+        """`box_coords` in every box: (n_boxes, k, 3)."""
+        legs = np.asarray(legs)
+        return np.stack([self.box_coords(legs, feet_world, com, euler, b) for b in range(self.n_boxes)])
+
+    def box_metric(self, legs, feet_world, com, euler) -> np.ndarray:
+        """(k,) the smallest over the leg's boxes of the largest |box coordinate|: ≤ 1 iff the foot is reachable
+        (inside some box); with one box, the ∞-norm of `box_coords`."""
+        return np.abs(self.box_coords_all(legs, feet_world, com, euler)).max(axis=-1).min(axis=0)
+
+    def reachable(self, legs, feet_world, com, euler) -> np.ndarray:
+        """(k,) bool: eq. (7) for each foot, inside some box of its leg."""
+        return self.box_metric(legs, feet_world, com, euler) <= 1.0
+
+    def common_box(self, legs, feet_world, com0, euler0, com1, euler1) -> np.ndarray:
+        """(k,) for each (stance) foot the first box of its leg that holds it at both poses, −1 where none does.
+        A stance leg keeps that one box for the whole transition (the TFM's rows along the horizon): with
+        RobotConfig.box_count > 1 the kinematic model of a transition is eq. (7) with a box chosen per leg."""
+        both = np.all(np.abs(self.box_coords_all(legs, feet_world, com0, euler0)) <= 1.0, axis=-1) & np.all(
+            np.abs(self.box_coords_all(legs, feet_world, com1, euler1)) <= 1.0, axis=-1)  # (B, k)
+        return np.where(both.any(axis=0), np.argmax(both, axis=0), -1)
+
+    def box_rows(self, legs, boxes) -> tuple[np.ndarray, np.ndarray]:
+        """(centres (k, 3) body frame, half-sizes (k, 3)) of box `boxes[i]` of leg `legs[i]`."""
+        rows = np.asarray(boxes) * 6 + np.asarray(legs)
+        return self._centers_all[rows], self._halves_all[rows]
 
     def in_box(self, leg: int, foot_world, com, euler) -> bool:
-        """Eq. (7) for one leg."""
-        return bool(np.all(np.abs(self.box_coords([leg], [foot_world], com, euler)) <= 1.0))
+        """Eq. (7) for one leg: the foot inside some box of the leg."""
+        return bool(self.reachable([leg], [foot_world], com, euler)[0])
 
     def box_center_world(self, legs, com, euler) -> np.ndarray:
         """World positions of the box centres of `legs` at body pose (com, euler)."""
@@ -167,10 +202,32 @@ def _ik_leg(cfg: RobotConfig, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return q, ok
 
 
+def _interval(a0, a1, b0, b1):
+    return np.clip(np.minimum(a1, b1) - np.maximum(a0, b0), 0.0, None)
+
+
+def _overlap_volume(cand, boxes) -> np.ndarray:
+    """Volume of box `cand` (x0, x1, b_y, z0, z1; arrays broadcast) inside the union of `boxes` (same form, y
+    symmetric), by inclusion–exclusion over the few boxes before it."""
+    total = 0.0
+    for r in range(1, len(boxes) + 1):
+        for sub in itertools.combinations(boxes, r):
+            x0, x1 = max(b[0] for b in sub), min(b[1] for b in sub)
+            by, z0, z1 = min(b[2] for b in sub), max(b[3] for b in sub), min(b[4] for b in sub)
+            if x1 <= x0 or z1 <= z0 or by <= 0:
+                continue
+            v = _interval(cand[0], cand[1], x0, x1) * 2 * np.minimum(cand[2], by) * _interval(cand[3], cand[4], z0, z1)
+            total = total + (-1) ** (r + 1) * v
+    return total
+
+
 @functools.lru_cache(maxsize=8)
-def _kinematic_box(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Leg-frame box [x0, x1] × [-b_y, b_y] × [z0, z1] with every point reachable: of the boxes at least
-    cfg.box_min_height tall, the one with the largest horizontal footprint (ties: the taller).
+def _kinematic_boxes(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray]:
+    """cfg.box_count leg-frame boxes [x0, x1] × [-b_y, b_y] × [z0, z1], every point of each reachable, as
+    (centres (B, 3), half-sizes (B, 3)). The first: of the boxes at least cfg.box_min_height tall, the one with
+    the largest horizontal footprint (ties: the taller). Each further one: of the boxes at least that tall whose
+    height interval overlaps the first's (so that a foot can pass between them at some body height), the one
+    that adds the most volume to the union of those before it.
 
     A point (x, y, z) of the leg frame is reachable iff its coxa angle atan2(y, x) is in range and
     (rho, z) = (hypot(x, y), z) lies in the planar workspace W. For a box with x0 > 0 the coxa condition is
@@ -178,6 +235,8 @@ def _kinematic_box(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray]:
     rho-interval times [z0, z1] lies in W. W is rasterised by IK membership; the search enumerates z-intervals,
     the rho-runs fully inside W for them, and the best (x0, x1, b_y) in each run.
     """
+    if cfg.box_count < 1:
+        raise ValueError(f"box_count must be at least 1, got {cfg.box_count}")
     h = cfg.box_grid
     reach = cfg.coxa + cfg.femur + cfg.tibia
     rho = np.arange(0.0, reach + h, h)
@@ -185,32 +244,41 @@ def _kinematic_box(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray]:
     grid = _ik_planar(cfg, rho[:, None], zs[None, :])[2]
     rows = np.flatnonzero(grid.any(axis=0))
     tan_c = np.tan(min(-cfg.coxa_range[0], cfg.coxa_range[1]))
-    best = (0.0, None)
-    for j0 in rows:
-        col = np.ones(len(rho), dtype=bool)
-        for j1 in range(j0, len(zs)):
-            col &= grid[:, j1]
-            if not col.any():
-                break
-            hz = zs[j1] - zs[j0]
-            if hz < cfg.box_min_height:
-                continue
-            idx = np.flatnonzero(col)
-            for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
-                ra, rb = rho[run[0]], rho[run[-1]]
-                x0 = np.arange(max(ra, h), rb, h)[:, None]
-                by = np.minimum(np.linspace(0.0, rb, 64)[None, :], x0 * tan_c)
-                x1 = np.sqrt(np.maximum(rb**2 - by**2, 0.0))
-                score = np.clip(x1 - x0, 0.0, None) * by * (1.0 + 1e-3 * hz)
-                if score.size and score.max() > best[0]:
-                    i, k = np.unravel_index(score.argmax(), score.shape)
-                    best = (score[i, k], (x0[i, 0], x1[i, k], by[i, k], zs[j0], zs[j1]))
-    if best[1] is None:
-        raise ValueError("the joint ranges leave no reachable box")
-    x0, x1, by, z0, z1 = best[1]
+    boxes: list[tuple] = []
+    for _ in range(cfg.box_count):
+        best = (0.0, None)
+        for j0 in rows:
+            col = np.ones(len(rho), dtype=bool)
+            for j1 in range(j0, len(zs)):
+                col &= grid[:, j1]
+                if not col.any():
+                    break
+                hz = zs[j1] - zs[j0]
+                if hz < cfg.box_min_height or (boxes and (zs[j1] <= boxes[0][3] or zs[j0] >= boxes[0][4])):
+                    continue
+                idx = np.flatnonzero(col)
+                for run in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1):
+                    ra, rb = rho[run[0]], rho[run[-1]]
+                    x0 = np.arange(max(ra, h), rb, h)[:, None]
+                    by = np.minimum(np.linspace(0.0, rb, 64)[None, :], x0 * tan_c)
+                    x1 = np.sqrt(np.maximum(rb**2 - by**2, 0.0))
+                    depth = np.clip(x1 - x0, 0.0, None)
+                    if boxes:
+                        score = depth * 2 * by * hz - _overlap_volume((x0, x1, by, zs[j0], zs[j1]), boxes)
+                    else:
+                        score = depth * by * (1.0 + 1e-3 * hz)
+                    if score.size and score.max() > best[0]:
+                        i, k = np.unravel_index(score.argmax(), score.shape)
+                        best = (score[i, k], (x0[i, 0], x1[i, k], by[i, k], zs[j0], zs[j1]))
+        if best[1] is None:
+            if not boxes:
+                raise ValueError("the joint ranges leave no reachable box")
+            raise ValueError(f"the joint ranges leave no box {len(boxes) + 1} that adds to the {len(boxes)} before")
+        boxes.append(best[1])
     m = cfg.box_margin
-    center = np.array([(x0 + x1) / 2, 0.0, (z0 + z1) / 2])
-    half = np.array([(x1 - x0) / 2 - m, by - m, (z1 - z0) / 2 - m])
-    if np.any(half <= 0):
+    b = np.array(boxes)
+    centers = np.stack([(b[:, 0] + b[:, 1]) / 2, np.zeros(len(b)), (b[:, 3] + b[:, 4]) / 2], axis=1)
+    halves = np.stack([(b[:, 1] - b[:, 0]) / 2 - m, b[:, 2] - m, (b[:, 4] - b[:, 3]) / 2 - m], axis=1)
+    if np.any(halves <= 0):
         raise ValueError("box margin exceeds the reachable box")
-    return center, half
+    return centers, halves

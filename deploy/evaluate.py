@@ -57,7 +57,8 @@ import numpy as np
 
 from actors.episode import StepRecord
 from actors.mdp import STALL_MOVE
-from common.config import REGIMES, EnvConfig, checkpoint_env, env_piles, parse_overrides, regime_robot
+from common.config import (REGIMES, EnvConfig, checkpoint_env, env_piles, parse_overrides, regime_robot,
+                           with_switches)
 from common.terrain import KINDS
 from common.transition import FeasibilityResult, TransitionRequest
 from deploy.progress import fmt_eta
@@ -198,8 +199,8 @@ def build_context(checkpoint: str, env: str, piles: int, feasibility: str, max_s
     from actors.mdp import PileMDP
     from feasibility_workers.tfm import TFM
 
-    cfg = EnvConfig(kind=env, feasibility=feasibility, max_steps=max_steps, robot=regime_robot(regime),
-                    **env_piles(piles), **mdp_switches(checkpoint, switches))
+    cfg = with_switches(EnvConfig(kind=env, feasibility=feasibility, max_steps=max_steps, robot=regime_robot(regime),
+                                  **env_piles(piles)), mdp_switches(checkpoint, switches))
     full_check = TFM(cfg.robot, cfg.tfm).check if feasibility == "kinematic" else None
     return {"mdp": PileMDP(cfg), "checker": make_checker(cfg), "full_check": full_check,
             "act": checkpoint_policy(checkpoint, deterministic=not sample), "max_steps": max_steps,

@@ -26,7 +26,7 @@ import os
 import sys
 
 from common.config import REGIMES
-from deploy.evaluate import evaluate
+from deploy.evaluate import evaluate, mdp_switches
 
 ENVS = ("E1", "E2", "E3")
 PILES = (600, 500, 400)
@@ -69,10 +69,11 @@ def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps
             path, policy_env, note = checkpoint_for(root, env, mode)
             if note:
                 notes.append(note)
+            switches = mdp_switches(path) if path is not None else None
             for piles in (PILES if env != "E4" else (600,)):
                 cell = {"env": env, "piles": piles if env != "E4" else None, "trained": mode, "evaluated": mode,
                         "policy_env": policy_env, "checkpoint": path, "paper": PAPER.get((piles, env, mode)),
-                        "ours": None}
+                        "switches": switches, "ours": None}
                 if path is not None:
                     where = f"Np={piles}" if env != "E4" else "fixed course"
                     print(f"[table2] {env} {where} {MODE_LABEL[mode]}: {path}", file=sys.stderr, flush=True)
@@ -149,6 +150,16 @@ def markdown(result: dict) -> str:
         ours = [find[("E4", None, m)]["ours"] for m in MODES]
         lines.append(f"| {metric} | " + " | ".join("—" if o is None else _fmt(metric, o[metric]) for o in ours) + " |")
     lines.append("| outcomes | " + " | ".join(_taxonomy(x) for x in e4) + " |")
+    trained = {}
+    for x in result["cells"]:
+        if x["checkpoint"] and x.get("switches") is not None:
+            trained.setdefault(x["checkpoint"], x["switches"])
+    if trained:
+        lines += ["", "## MDP switches each checkpoint trained under (and was evaluated in)", "",
+                  "Besides the defaults of common.config.EnvConfig / RobotConfig; `robot.box_count` is the number of "
+                  "kinematic boxes per leg (1: eq. 7's one box).", "", "| checkpoint | switches |", "|---|---|"]
+        lines += [f"| `{path}` | " + (", ".join(f"{k}={v}" for k, v in sorted(sw.items())) or "defaults") + " |"
+                  for path, sw in trained.items()]
     if result["notes"]:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in result["notes"]]
     return "\n".join(lines) + "\n"

@@ -112,21 +112,31 @@ def _outside(coords: np.ndarray) -> bool:
 
 
 def endpoint_check(robot: Hexapod, request: TransitionRequest) -> Reason | None:
-    """The kinematic rows that depend only on the request: eq. (7) for the stance feet at t = 0 and t = T, and
-    for the swing targets at t = T. Returns the first failing reason, or None if all hold.
+    """The kinematic rows that depend only on the request: eq. (7) for the stance feet at t = 0 and t = T (one box
+    per stance leg holding its foot at both, `Hexapod.common_box`), and for the swing targets at t = T (any box
+    of the leg). Returns the first failing reason, or None if all hold.
 
     These rows are constant for the NLP, so they are decided here and kept out of it (a constant infeasible row
     would only make Ipopt spend its iterations proving what numpy sees in microseconds).
     """
     c = int(request.stance_tripod)
     stance, swing = TRIPODS[c], TRIPODS[1 - c]
-    if _outside(robot.box_coords(stance, request.stance_feet, request.com0, request.euler0)):
+    if not robot.reachable(stance, request.stance_feet, request.com0, request.euler0).all():
         return Reason.KINEMATIC_START
-    if _outside(robot.box_coords(stance, request.stance_feet, request.com1, request.euler1)):
+    if np.any(robot.common_box(stance, request.stance_feet, request.com0, request.euler0,
+                               request.com1, request.euler1) < 0):
         return Reason.KINEMATIC_END
-    if _outside(robot.box_coords(swing, request.swing_feet, request.com1, request.euler1)):
+    if not robot.reachable(swing, request.swing_feet, request.com1, request.euler1).all():
         return Reason.SWING_UNREACHABLE
     return None
+
+
+def stance_boxes(robot: Hexapod, request: TransitionRequest) -> tuple[np.ndarray, np.ndarray]:
+    """(centres (3, 3) body frame, half-sizes (3, 3)) of the box each stance leg keeps along the transition: the
+    first holding its foot at both ends (box 0 where none does; the endpoint check rejects that request)."""
+    legs = TRIPODS[int(request.stance_tripod)]
+    boxes = robot.common_box(legs, request.stance_feet, request.com0, request.euler0, request.com1, request.euler1)
+    return robot.box_rows(legs, np.maximum(boxes, 0))
 
 
 # ----- the model, written once for CasADi SX and numpy ----------------------------------------------------------
@@ -232,11 +242,12 @@ class _Layout:
         self.n = n
         self.n_states = (n - 1) * NX
         self.nz = self.n_states + n * NU
-        # p = (x0 (12), xT (12), stance feet (9), T, μ, box centres (9, body frame), leg rotations (27))
+        # p = (x0 (12), xT (12), stance feet (9), T, μ, box centres (9, body frame), leg rotations (27),
+        #      box half-sizes (9)): the stance legs' boxes (`stance_boxes`)
         self.p_x0, self.p_xT, self.p_feet = slice(0, 12), slice(12, 24), slice(24, 33)
         self.p_T, self.p_mu = 33, 34
-        self.p_centers, self.p_rots = slice(35, 44), slice(44, 71)
-        self.np = 71
+        self.p_centers, self.p_rots, self.p_halves = slice(35, 44), slice(44, 71), slice(71, 80)
+        self.np = 80
 
     def states(self, z):
         return z[: self.n_states]
@@ -310,6 +321,7 @@ class TFM:
         feet = ca.reshape(p[L.p_feet], 3, 3).T  # row i = foot i (reshape is column-major)
         centers = ca.reshape(p[L.p_centers], 3, 3).T
         rots = [ca.reshape(p[L.p_rots][9 * i : 9 * i + 9], 3, 3).T for i in range(3)]
+        halves = ca.reshape(p[L.p_halves], 3, 3).T
         dt = T / n
         xs = [x0] + [L.states(z)[NX * k : NX * (k + 1)] for k in range(n - 1)] + [xT]
         us = [L.forces(z)[NU * k : NU * (k + 1)] for k in range(n)]
@@ -321,7 +333,7 @@ class TFM:
                 ux, uy, uz = us[k][3 * i], us[k][3 * i + 1], us[k][3 * i + 2]
                 g_fric += [ux - mu * uz, -ux - mu * uz, uy - mu * uz, -uy - mu * uz]
         for k in range(1, n):  # nodes 0 and N are parameters: checked by endpoint_check
-            g_box.append(self._box_sx(xs[k], feet, centers, rots))
+            g_box.append(self._box_sx(xs[k], feet, centers, rots, halves))
         g = ca.vertcat(*g_dyn, *g_box, *g_fric)
         n_dyn, n_box, n_fric = NX * n, 9 * (n - 1), 12 * n
         self._lbg = np.concatenate([np.zeros(n_dyn), -np.ones(n_box), np.full(n_fric, -np.inf)])
@@ -351,14 +363,13 @@ class TFM:
         return base | {"max_iter": c.reference_max_iter, "tol": c.reference_tol, "max_wall_time": 1e6,
                        "max_cpu_time": 1e6}
 
-    def _box_sx(self, x, feet, centers, rots):
+    def _box_sx(self, x, feet, centers, rots, halves):
         """Eq. (7) as `Hexapod.box_coords` computes it: leg_rot (R(θ)ᵀ (p − r) − box centre) / half-size."""
         r_t = rotation(x[6:9], ca).T
-        half = ca.DM(self.robot.box_half)
         rows = []
         for i in range(3):
             body = r_t @ (feet[i, :].T - x[0:3])
-            rows.append(rots[i] @ (body - centers[i, :].T) / half)
+            rows.append(rots[i] @ (body - centers[i, :].T) / halves[i, :].T)
         return ca.vertcat(*rows)
 
     # ----- parameters and guesses -------------------------------------------------------------------------
@@ -366,9 +377,10 @@ class TFM:
         """The NLP parameter vector p for a request (friction μ from the robot config unless given)."""
         legs = TRIPODS[int(request.stance_tripod)]
         mu = self.robot.cfg.friction if mu is None else mu
+        centers, halves = stance_boxes(self.robot, request)
         return np.concatenate([
             *_rest_states(request), np.asarray(request.stance_feet, float).ravel(), [request.duration, mu],
-            self.robot.box_center[legs].ravel(), self.robot.leg_rot[legs].ravel(),
+            centers.ravel(), self.robot.leg_rot[legs].ravel(), halves.ravel(),
         ])
 
     def initial_guess(self, request: TransitionRequest) -> np.ndarray:
@@ -403,7 +415,8 @@ class TFM:
         legs = TRIPODS[int(request.stance_tripod)]
         defect = xs[1:] - xs[:-1] - dt * srbd_rhs(robot, xs[:-1], us, feet)
         body = np.einsum("kba,kjb->kja", rotation(xs[:, 6:9]), feet[None] - xs[:, None, 0:3])  # Rᵀ (p − r)
-        box = np.einsum("jab,kjb->kja", robot.leg_rot[legs], body - robot.box_center[legs]) / robot.box_half
+        centers, halves = stance_boxes(robot, request)
+        box = np.einsum("jab,kjb->kja", robot.leg_rot[legs], body - centers) / halves
         ux, uy, uz = us[..., 0], us[..., 1], us[..., 2]
         return float(max(
             np.max(np.abs(defect)),

@@ -312,7 +312,8 @@ def main(argv: list[str] | None = None) -> int:
                         metrics_period=rc.bus.metrics_period)
         stop_requested(worker.request_stop)
         worker.declare()
-        print(f"worker {args.id} ready on {worker.key} (TFM built in {tfm.build_s:.2f} s)", flush=True)
+        print(f"worker {args.id} ready on {worker.key} (TFM built in {tfm.build_s:.2f} s, "
+              f"{tfm.robot.n_boxes} kinematic boxes per leg)", flush=True)
         worker.serve()
     print(f"worker {args.id} stopped after {worker.served} requests", flush=True)
     return 0

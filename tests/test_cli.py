@@ -78,11 +78,14 @@ def test_every_entry_point_has_generated_help(module, flags):
 def test_env_switches_reach_the_environment_and_bad_ones_are_refused():
     """`--set env.FIELD=VALUE` sets an MDP switch of the run's environment (typed like the field); a field the
     run's own flags own, an unknown one or a badly typed value stops the command line with its reason."""
-    rc = _parse(["--env", "E2", "--set", "env.stall_escape=false", "env.cramped_landing=0.25", "ppo.gamma=0.9"])
+    rc = _parse(["--env", "E2", "--set", "env.stall_escape=false", "env.cramped_landing=0.25",
+                 "ppo.gamma=0.9", "env.robot.box_count=3"])
     env = rc.env()
     assert (env.kind, env.stall_escape, env.cramped_landing) == ("E2", False, 0.25)
-    assert rc.env_switches() == {"stall_escape": False, "cramped_landing": 0.25}
+    assert env.robot.box_count == 3 and env.robot.friction == 0.5  # one robot field set, the regime's others kept
+    assert rc.env_switches() == {"stall_escape": False, "cramped_landing": 0.25, "robot.box_count": 3}
     for bad, why in (("env.kind=E3", "set by the run's own options"), ("env.no_such=1", "no such field"),
-                     ("env.cramped_landing=far", "not a float"), ("gamma=0.9", "expected policy.FIELD")):
+                     ("env.cramped_landing=far", "not a float"), ("gamma=0.9", "expected policy.FIELD"),
+                     ("env.robot.hip_yaw=0", "not a scalar")):
         with pytest.raises(SystemExit, match=why):
             _parse(["--set", bad])

@@ -229,6 +229,8 @@ def test_table2_prints_the_failure_taxonomy(checkpoint, tmp_path):
     assert row[2].split()[0] in ev.OUTCOMES and "%" in row[2]  # E1 with TFM
     assert row[3].strip() == "—"  # E1 without TFM: no checkpoint here
     assert any("E2 without TFM: no checkpoint" in n for n in result["notes"])
+    switches = md.split("## MDP switches")[1]
+    assert f"`{tmp_path / 'E1_tfm' / 'checkpoint.pt'}` | defaults |" in switches
 
 
 def test_the_mdp_switches_a_checkpoint_trained_under_apply_and_set_overrides_them(checkpoint, tmp_path):
@@ -240,12 +242,15 @@ def test_the_mdp_switches_a_checkpoint_trained_under_apply_and_set_overrides_the
 
     state = ckpt.load(checkpoint)
     assert ev.mdp_switches(checkpoint) == {}
-    state["extra"] = {**state.get("extra", {}), "env": {"count_stalls": False, "cramped_landing": 0.25}}
+    state["extra"] = {**state.get("extra", {}),
+                      "env": {"count_stalls": False, "cramped_landing": 0.25, "robot.box_count": 2}}
     path = str(tmp_path / "switched.pt")
     ckpt.save_atomic(state, path)
     ctx = ev.build_context(path, "E1", 400, "kinematic", 300)
     assert (ctx["mdp"].cfg.count_stalls, ctx["mdp"].cfg.cramped_landing) == (False, 0.25)
+    assert ctx["mdp"].robot.n_boxes == 2 and ctx["full_check"].__self__.robot.n_boxes == 2  # one robot for all
     out = tmp_path / "r.json"
     assert ev.main(["--checkpoint", path, "--env", "E1", "--piles", "400", "--episodes", "1", "--workers", "1",
                     "--feasibility", "kinematic", "--quiet", "--out", str(out), "--set", "env.cramped_landing=0"]) == 0
-    assert json.loads(out.read_text())["config"]["mdp_switches"] == {"count_stalls": False, "cramped_landing": 0.0}
+    assert json.loads(out.read_text())["config"]["mdp_switches"] == {"count_stalls": False, "cramped_landing": 0.0,
+                                                                     "robot.box_count": 2}

@@ -22,7 +22,8 @@ from learner.metrics import read_scalars
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = ["--feasibility", "tfm", "--actors", "1", "--envs-per-actor", "4", "--segment", "16",
          "--frames-per-batch", "64", "--epochs", "1", "--mini-batch", "64", "--max-episode-steps", "20",
-         "--set", "policy.init_selector_loc=-1.2", "policy.init_log_std=-1.6", "env.cramped_landing=0.25"]
+         "--set", "policy.init_selector_loc=-1.2", "policy.init_log_std=-1.6", "env.cramped_landing=0.25",
+         "env.robot.box_count=2"]
 """Tiny batches; a policy that steps onto the nearest piles, so that many proposals reach the NLP workers."""
 
 LEARNER_TAGS = {"loss/policy", "loss/value", "train/acceptance", "train/episode_reward", "feasibility/ok",
@@ -116,7 +117,9 @@ def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     assert set(summary["steady"]["cpu_s"]) == {"router", "learner", "actor", "worker"}
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert state["counters"]["updates"] == 4 and state["extra"]["counters"]["env_steps"] == 256
-    assert state["extra"]["env"] == {"cramped_landing": 0.25}  # the MDP switch the run trained under
+    assert state["extra"]["env"] == {"cramped_landing": 0.25, "robot.box_count": 2}  # the switches it trained under
+    for w in ("w0", "w1"):  # the workers decide with the actors' robot
+        assert "2 kinematic boxes per leg" in (tmp_path / "run" / "logs" / f"worker_{w}.log").read_text()
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
