@@ -263,12 +263,13 @@ class PileMDP:
         endpoint check's stance rows); the pose moved by `base` (default: the current pose) passes."""
         legs, feet = state.stance_legs, state.feet[state.stance_legs]
         base = np.zeros(5) if base is None else base
+        holding = self.robot.in_boxes(legs, feet, state.com, state.euler)  # (n_boxes, 3) at the current pose
 
         def inside(t: float) -> bool:
             m = base + t * d
             com = state.com + m[:3]
             euler = state.euler + np.array([m[3], m[4], 0.0])
-            return bool(np.all(self.robot.common_box(legs, feet, state.com, state.euler, com, euler) >= 0))
+            return bool(np.all(np.any(holding & self.robot.in_boxes(legs, feet, com, euler), axis=0)))
 
         if inside(1.0):
             return 1.0
@@ -292,7 +293,7 @@ class PileMDP:
             euler = state.euler + np.array([move[3], move[4], 0.0])
             boxes = np.maximum(self.robot.common_box(legs, feet, state.com, state.euler, state.com + move[:3], euler), 0)
             u = self.robot.box_coords(legs, feet, state.com + move[:3], euler, boxes)  # (3, 3), in the box kept
-            jac = -(self.robot._lin_all[boxes * 6 + legs] @ euler_to_matrix(euler).T)  # ∂u/∂com, (3, 3, 3)
+            jac = -(self.robot._lin_b[boxes, legs] @ euler_to_matrix(euler).T)  # ∂u/∂com, (3, 3, 3)
             du = jac @ rest[:3]
             binding = (np.abs(u) > 1.0 - SLIDE_FACE) & (np.sign(u) * du > 0)
             if not binding.any():

@@ -57,29 +57,29 @@ class ReachSearch:
     def _inside(self, legs, feet, com, r_t) -> np.ndarray:
         """(n_boxes, L, O, M) bool: foot o of leg l (feet (L, O, 3)) inside box b of the leg at pose m
         (com (M, 3))."""
-        rows = (np.arange(self.robot.n_boxes)[:, None] * 6 + np.asarray(legs)[None]).ravel()  # box-major
-        a = self.robot._lin_all[rows] @ r_t  # (B·L, 3, 3)
+        legs = np.asarray(legs)
+        a = self.robot._lin_b[:, legs].reshape(-1, 3, 3) @ r_t  # (B·L, 3, 3), box-major
         feet = np.tile(np.asarray(feet), (self.robot.n_boxes, 1, 1))
-        ap = np.einsum("lab,lob->loa", a, feet) - self.robot._off_all[rows][:, None]  # (B·L, O, 3)
+        ap = np.einsum("lab,lob->loa", a, feet) - self.robot._off_b[:, legs].reshape(-1, 3)[:, None]  # (B·L, O, 3)
         ar = np.einsum("lab,mb->lma", a, com)  # (B·L, M, 3)
         inside = np.all(np.abs(ap[:, :, None] - ar[:, None]) <= 1.0, axis=-1)
         return inside.reshape(self.robot.n_boxes, len(legs), *inside.shape[1:])
 
     def _swing_ok(self, terrain: Terrain, swing_legs, pools, com, r_t) -> np.ndarray:
         """(M,) bool: CoM in the field and every swing leg with a pile of its pool inside some box."""
+        n_boxes, legs = self.robot.n_boxes, np.asarray(swing_legs)
+        a = self.robot._lin_b[:, legs].reshape(-1, 3, 3) @ r_t  # (B·3, 3, 3), box-major
+        piles = np.tile(terrain.piles[pools], (n_boxes, 1, 1))  # (B·3, K, 3)
+        ap = np.einsum("lab,lkb->lka", a, piles) - self.robot._off_b[:, legs].reshape(-1, 3)[:, None]
+        ar = np.einsum("lab,mb->mla", a, com)  # (M, B·3, 3)
+        lo, hi = ar.min(axis=0), ar.max(axis=0)  # a pile outside [lo − 1, hi + 1] is inside at no pose
         x0, x1, y0, y1 = terrain.bounds
         good = (com[:, 0] >= x0) & (com[:, 0] <= x1) & (com[:, 1] >= y0) & (com[:, 1] <= y1)
-        for leg, pool in zip(swing_legs, pools):
-            some = np.zeros(len(com), dtype=bool)
-            for b in range(self.robot.n_boxes):
-                a = self.robot._lin_all[b * 6 + leg] @ r_t
-                ap = terrain.piles[pool] @ a.T - self.robot._off_all[b * 6 + leg]  # (K, 3)
-                ar = com @ a.T  # (M, 3)
-                lo, hi = ar.min(axis=0), ar.max(axis=0)  # a pile outside [lo − 1, hi + 1] is inside at no pose
-                near = ap[np.all((ap >= lo - 1.0) & (ap <= hi + 1.0), axis=1)]  # (K', 3)
-                some |= np.any(np.all(np.abs(near[None] - ar[:, None]) <= 1.0, axis=-1), axis=-1)
-            good &= some
-        return good
+        some = np.zeros((len(legs), len(com)), dtype=bool)
+        for row in range(n_boxes * len(legs)):
+            near = ap[row][np.all((ap[row] >= lo[row] - 1.0) & (ap[row] <= hi[row] + 1.0), axis=1)]  # (K', 3)
+            some[row % len(legs)] |= np.any(np.all(np.abs(near[None] - ar[:, row, None, :]) <= 1.0, axis=-1), axis=-1)
+        return good & some.all(axis=0)
 
     def pools(self, terrain: Terrain, swing_legs, com, euler) -> np.ndarray:
         centres = self.robot.box_center_world(swing_legs, com, euler)
@@ -126,7 +126,7 @@ class ReachSearch:
         n = max(len(o) for o in options)
         feet = np.stack([terrain.piles[np.pad(o, (0, n - len(o)), mode="edge")] for o in options])  # (3, n, 3)
         legs = np.repeat(state.swing_legs, n)
-        landed = np.abs(self.robot.box_coords_all(legs, feet.reshape(-1, 3), com, euler)).max(axis=-1) <= 1.0
+        landed = self.robot.in_boxes(legs, feet.reshape(-1, 3), com, euler)  # (n_boxes, 3 n)
         kept = self._inside(state.swing_legs, feet, poses, r_t) & landed.reshape(-1, 3, n)[..., None]
         inside = kept.any(axis=0) & swing_ok  # (3, n, G): in one box at the landing and after the next move
         ok = inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]  # (n, n, n, G)
@@ -142,8 +142,7 @@ class ReachSearch:
         """(M,) bool of `ok` for the state moved by each of moves (M, 5)."""
         pools = self.pools(terrain, state.swing_legs, state.com, state.euler)
         stance_feet = state.feet[state.stance_legs]
-        holding = np.abs(self.robot.box_coords_all(state.stance_legs, stance_feet, state.com, state.euler)
-                         ).max(axis=-1) <= 1.0  # (n_boxes, 3)
+        holding = self.robot.in_boxes(state.stance_legs, stance_feet, state.com, state.euler)  # (n_boxes, 3)
         out = np.zeros(len(moves), dtype=bool)
         attitudes, group = np.unique(moves[:, 3:5], axis=0, return_inverse=True)
         for g, att in enumerate(attitudes):  # a handful: the shrunk moves' and the grid's two

@@ -83,7 +83,9 @@ class Hexapod:
         # the principal box (box 0), which the observation, the reset pose and the candidate pools are relative to
         self.box_center_leg, self.box_half = centers_leg[0], halves[0]
         self.box_center = self._centers_all[:6]
-        self._box_lin, self._box_off = self._lin_all[:6], self._off_all[:6]
+        self._lin_b = self._lin_all.reshape(self.n_boxes, 6, 3, 3)  # [box, leg]
+        self._off_b = self._off_all.reshape(self.n_boxes, 6, 3)
+        self._box_lin, self._box_off = self._lin_b[0], self._off_b[0]
 
     # ----- single-leg kinematics -------------------------------------------------------------------------------
     def fk_leg(self, q) -> np.ndarray:
@@ -115,20 +117,29 @@ class Hexapod:
 
         legs (k,), feet_world (k, 3) → (k, 3); the foot is inside that box iff every |entry| ≤ 1.
         """
-        rows = np.asarray(box) * 6 + np.asarray(legs)
-        r_wb = euler_to_matrix(euler)
-        body = (np.asarray(feet_world, dtype=float) - np.asarray(com, dtype=float)) @ r_wb  # R^T (p - r)
-        return np.einsum("kab,kb->ka", self._lin_all[rows], body) - self._off_all[rows]
+        legs = np.asarray(legs)
+        lin, off = (self._lin_b[box][legs], self._off_b[box][legs]) if np.ndim(box) == 0 else (
+            self._lin_b[box, legs], self._off_b[box, legs])
+        return np.einsum("kab,kb->ka", lin, self._body(feet_world, com, euler)) - off
 
     def box_coords_all(self, legs, feet_world, com, euler) -> np.ndarray:
         """`box_coords` in every box: (n_boxes, k, 3)."""
         legs = np.asarray(legs)
-        return np.stack([self.box_coords(legs, feet_world, com, euler, b) for b in range(self.n_boxes)])
+        return np.einsum("zkab,kb->zka", self._lin_b[:, legs], self._body(feet_world, com, euler)) - self._off_b[:, legs]
+
+    @staticmethod
+    def _body(feet_world, com, euler) -> np.ndarray:
+        """World feet (k, 3) in the body frame at pose (com, euler): R^T (p - r)."""
+        return (np.asarray(feet_world, dtype=float) - np.asarray(com, dtype=float)) @ euler_to_matrix(euler)
 
     def box_metric(self, legs, feet_world, com, euler) -> np.ndarray:
         """(k,) the smallest over the leg's boxes of the largest |box coordinate|: ≤ 1 iff the foot is reachable
         (inside some box); with one box, the ∞-norm of `box_coords`."""
         return np.abs(self.box_coords_all(legs, feet_world, com, euler)).max(axis=-1).min(axis=0)
+
+    def in_boxes(self, legs, feet_world, com, euler) -> np.ndarray:
+        """(n_boxes, k) bool: each foot inside each box of its leg."""
+        return np.all(np.abs(self.box_coords_all(legs, feet_world, com, euler)) <= 1.0, axis=-1)
 
     def reachable(self, legs, feet_world, com, euler) -> np.ndarray:
         """(k,) bool: eq. (7) for each foot, inside some box of its leg."""
@@ -138,8 +149,7 @@ class Hexapod:
         """(k,) for each (stance) foot the first box of its leg that holds it at both poses, −1 where none does.
         A stance leg keeps that one box for the whole transition (the TFM's rows along the horizon): with
         RobotConfig.box_count > 1 the kinematic model of a transition is eq. (7) with a box chosen per leg."""
-        both = np.all(np.abs(self.box_coords_all(legs, feet_world, com0, euler0)) <= 1.0, axis=-1) & np.all(
-            np.abs(self.box_coords_all(legs, feet_world, com1, euler1)) <= 1.0, axis=-1)  # (B, k)
+        both = self.in_boxes(legs, feet_world, com0, euler0) & self.in_boxes(legs, feet_world, com1, euler1)
         return np.where(both.any(axis=0), np.argmax(both, axis=0), -1)
 
     def box_rows(self, legs, boxes) -> tuple[np.ndarray, np.ndarray]:
