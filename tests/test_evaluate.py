@@ -229,8 +229,10 @@ def test_table2_prints_the_failure_taxonomy(checkpoint, tmp_path):
     assert row[2].split()[0] in ev.OUTCOMES and "%" in row[2]  # E1 with TFM
     assert row[3].strip() == "—"  # E1 without TFM: no checkpoint here
     assert any("E2 without TFM: no checkpoint" in n for n in result["notes"])
-    switches = md.split("## MDP switches")[1]
-    assert f"`{tmp_path / 'E1_tfm' / 'checkpoint.pt'}` | defaults |" in switches
+    listed = next(line for line in md.split("## MDP switches")[1].splitlines()
+                  if line.startswith(f"| `{tmp_path / 'E1_tfm' / 'checkpoint.pt'}` |"))
+    trained = ev.mdp_switches(checkpoint)  # the shipped policy's own, listed for its column
+    assert all(f"{k}={v}" in listed for k, v in trained.items()) and (trained or "defaults" in listed)
 
 
 def test_the_mdp_switches_a_checkpoint_trained_under_apply_and_set_overrides_them(checkpoint, tmp_path):
@@ -241,7 +243,10 @@ def test_the_mdp_switches_a_checkpoint_trained_under_apply_and_set_overrides_the
     from common import checkpoint as ckpt
 
     state = ckpt.load(checkpoint)
-    assert ev.mdp_switches(checkpoint) == {}
+    state["extra"] = {k: v for k, v in (state.get("extra") or {}).items() if k != "env"}  # as saved before
+    old = str(tmp_path / "old.pt")
+    ckpt.save_atomic(state, old)
+    assert ev.mdp_switches(old) == {} and ev.build_context(old, "E1", 400, "kinematic", 300)["mdp"].robot.n_boxes == 1
     state["extra"] = {**state.get("extra", {}),
                       "env": {"count_stalls": False, "cramped_landing": 0.25, "robot.box_count": 2}}
     path = str(tmp_path / "switched.pt")
