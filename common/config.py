@@ -80,9 +80,9 @@ REGIMES: dict[str, dict] = {
 """Named RobotConfig settings (issue 13), chosen with --regime. "default": the robot above; at T = 0.5 s the NLP
 never rejects a move the kinematic boxes accept. "dynamic": a fast gait (T = 0.12 s, about four tripod steps per
 second) on wet piles (μ = 0.15, rubber on wet wood or steel): the friction cones decide. Measured on the
-kinematic-only policies of checkpoints/ (validation seed 2, Np 600, 20 episodes): the share of their accepted
-transitions that the full TFM of the regime accepts is 0.61 on E3 (0.87 at T = 0.15 s, μ = 0.15; 0.81 at
-T = 0.12 s, μ = 0.2), against 1.0 in the default regime."""
+one-box kinematic-only policies shipped before RobotConfig.box_count (validation seed 2, Np 600, 20 episodes):
+the share of their accepted transitions that the full TFM of the regime accepts is 0.61 on E3 (0.87 at
+T = 0.15 s, μ = 0.15; 0.81 at T = 0.12 s, μ = 0.2), against 1.0 in the default regime."""
 
 
 def regime_robot(regime: str) -> "RobotConfig":
