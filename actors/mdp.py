@@ -291,7 +291,8 @@ class PileMDP:
         rest[:3] = (1.0 - t) * d[:3]  # the attitude change stays shortened
         for _ in range(2):
             euler = state.euler + np.array([move[3], move[4], 0.0])
-            boxes = np.maximum(self.robot.common_box(legs, feet, state.com, state.euler, state.com + move[:3], euler), 0)
+            boxes = np.maximum(self.robot.common_box(legs, feet, state.com, state.euler, state.com + move[:3], euler),
+                               0)  # the box each stance foot keeps
             u = self.robot.box_coords(legs, feet, state.com + move[:3], euler, boxes)  # (3, 3), in the box kept
             jac = -(self.robot._lin_b[boxes, legs] @ euler_to_matrix(euler).T)  # ∂u/∂com, (3, 3, 3)
             du = jac @ rest[:3]

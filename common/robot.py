@@ -76,7 +76,8 @@ class Hexapod:
         self.n_boxes = len(halves)
         self.boxes_center_leg, self.boxes_half = centers_leg, halves
         # box b of leg l is row b·6 + l of the stacked arrays below ("virtual legs"), so every box test is one pass
-        self._centers_all = (self.hip_position[None] + np.einsum("iba,kb->kia", self.leg_rot, centers_leg)).reshape(-1, 3)
+        self._centers_all = (self.hip_position[None]
+                             + np.einsum("iba,kb->kia", self.leg_rot, centers_leg)).reshape(-1, 3)
         self._halves_all = np.repeat(halves, 6, axis=0)  # (B·6, 3)
         self._lin_all = np.tile(self.leg_rot, (self.n_boxes, 1, 1)) / self._halves_all[:, :, None]  # rows scaled
         self._off_all = np.einsum("kab,kb->ka", self._lin_all, self._centers_all)  # (B·6, 3)
@@ -125,7 +126,8 @@ class Hexapod:
     def box_coords_all(self, legs, feet_world, com, euler) -> np.ndarray:
         """`box_coords` in every box: (n_boxes, k, 3)."""
         legs = np.asarray(legs)
-        return np.einsum("zkab,kb->zka", self._lin_b[:, legs], self._body(feet_world, com, euler)) - self._off_b[:, legs]
+        body = self._body(feet_world, com, euler)
+        return np.einsum("zkab,kb->zka", self._lin_b[:, legs], body) - self._off_b[:, legs]
 
     @staticmethod
     def _body(feet_world, com, euler) -> np.ndarray:
