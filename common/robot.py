@@ -75,17 +75,14 @@ class Hexapod:
         centers_leg, halves = _kinematic_boxes(c)  # (B, 3) each: RobotConfig.box_count boxes, the first principal
         self.n_boxes = len(halves)
         self.boxes_center_leg, self.boxes_half = centers_leg, halves
-        # box b of leg l is row b·6 + l of the stacked arrays below ("virtual legs"), so every box test is one pass
-        self._centers_all = (self.hip_position[None]
-                             + np.einsum("iba,kb->kia", self.leg_rot, centers_leg)).reshape(-1, 3)
-        self._halves_all = np.repeat(halves, 6, axis=0)  # (B·6, 3)
-        self._lin_all = np.tile(self.leg_rot, (self.n_boxes, 1, 1)) / self._halves_all[:, :, None]  # rows scaled
-        self._off_all = np.einsum("kab,kb->ka", self._lin_all, self._centers_all)  # (B·6, 3)
+        # every box array is indexed [box, leg], so a test of all boxes is one pass
+        self._centers_b = self.hip_position[None] + np.einsum("iba,kb->kia", self.leg_rot, centers_leg)  # (B, 6, 3)
+        self._halves_b = np.broadcast_to(halves[:, None], (self.n_boxes, 6, 3))
+        self._lin_b = self.leg_rot[None] / halves[:, None, :, None]  # (B, 6, 3, 3): leg_rot rows over half-sizes
+        self._off_b = np.einsum("zkab,zkb->zka", self._lin_b, self._centers_b)  # (B, 6, 3)
         # the principal box (box 0), which the observation, the reset pose and the candidate pools are relative to
         self.box_center_leg, self.box_half = centers_leg[0], halves[0]
-        self.box_center = self._centers_all[:6]
-        self._lin_b = self._lin_all.reshape(self.n_boxes, 6, 3, 3)  # [box, leg]
-        self._off_b = self._off_all.reshape(self.n_boxes, 6, 3)
+        self.box_center = self._centers_b[0]
         self._box_lin, self._box_off = self._lin_b[0], self._off_b[0]
 
     # ----- single-leg kinematics -------------------------------------------------------------------------------
@@ -156,8 +153,8 @@ class Hexapod:
 
     def box_rows(self, legs, boxes) -> tuple[np.ndarray, np.ndarray]:
         """(centres (k, 3) body frame, half-sizes (k, 3)) of box `boxes[i]` of leg `legs[i]`."""
-        rows = np.asarray(boxes) * 6 + np.asarray(legs)
-        return self._centers_all[rows], self._halves_all[rows]
+        boxes, legs = np.asarray(boxes), np.asarray(legs)
+        return self._centers_b[boxes, legs], self._halves_b[boxes, legs]
 
     def in_box(self, leg: int, foot_world, com, euler) -> bool:
         """Eq. (7) for one leg: the foot inside some box of the leg."""
