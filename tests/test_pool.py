@@ -385,6 +385,7 @@ def test_malformed_and_oversize_queries_do_not_wait_behind_solves(zenoh_hub, run
                 assert done.acquire(timeout=15)
         finally:
             worker.stop()
-    assert [n for n, _ in order[:2]] == ["garbage", "oversize"] and not any(ok for _, ok in order[:2]), order
+    # The two refusals are answered on the query thread, each at once: either may come first.
+    assert sorted(order[:2]) == [("garbage", False), ("oversize", False)], order
     assert sorted(order[2:]) == [("good0", True), ("good1", True)], order
     assert worker.refused.counts == {"worker": 2}
