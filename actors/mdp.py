@@ -32,6 +32,9 @@ SLIDE_FACE = 0.05
 """A stance box face counts as met by the shortened move when the foot is within this (box units) of it."""
 STALL_MOVE = 1e-3
 """An accepted step whose CoM moved less than this (m) is a stall (EnvConfig.count_stalls)."""
+REPAIR_MARGIN = 0.9
+"""Fraction of the friction bound a substituted move may use (EnvConfig.reach_within_friction): the bound is
+reached only by impulsive pushes, so moves at it rarely pass the whole NLP."""
 CANDIDATE_POOL = 32
 """Box-metric candidates are ranked among this many horizontally nearest piles (a box half-length, 91 mm, holds
 ~10 piles of a 600-pile field in each direction along it; 32 reach ~150 mm)."""
@@ -112,7 +115,22 @@ class PileMDP:
         self.robot = robot or Hexapod(self.cfg.robot)
         c = self.cfg
         self.scale = np.array([c.max_dcom_xy, c.max_dcom_xy, c.max_dcom_z, c.max_datt, c.max_datt])
-        self.reach = ReachSearch(self.robot, self.scale)
+        self.reach = ReachSearch(self.robot, self.scale, self._repair_reach())
+        # the reset's test of the first step ignores the cap, so both checkers draw the same episodes
+        capped = np.any(self.reach.scale != self.scale)
+        self.start_reach = ReachSearch(self.robot, self.scale) if capped else self.reach
+
+    def _repair_reach(self) -> float:
+        """How far along x and y a move the MDP substitutes may go (EnvConfig.reach_within_friction): a fraction
+        REPAIR_MARGIN of the friction bound of one step (feasibility_workers.refutation.friction_reach) when the
+        TFM decides the steps, else unbounded."""
+        c = self.cfg
+        if not (c.reach_within_friction and c.feasibility == "tfm"):
+            return np.inf
+        from feasibility_workers.refutation import friction_reach
+
+        r = c.robot
+        return REPAIR_MARGIN * friction_reach(r.step_duration, r.friction, c.tfm.n_intervals, r.gravity, c.tfm.check_tol)
 
     # ----- reset (§4.2) ----------------------------------------------------------------------------------------
     def reset(self, seed: int) -> State:
@@ -157,7 +175,7 @@ class PileMDP:
     def _can_step(self, terrain: Terrain, pose) -> bool:
         """Some move of the reach search gives every swing leg a pile: the start is not a trap."""
         com, euler, feet = pose
-        return self.reach.repair(terrain, State(None, com, euler, feet, tripod=0), np.zeros(5)) is not None
+        return self.start_reach.repair(terrain, State(None, com, euler, feet, tripod=0), np.zeros(5)) is not None
 
     def _centre_stance(self, com, euler, feet, legs) -> np.ndarray:
         """Shift the CoM (least squares) so that the stance feet sit as near their box centres as they can.

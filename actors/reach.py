@@ -10,6 +10,10 @@ at least one pile inside every swing leg's box at the end pose. `PileMDP` uses i
 All checks are the endpoint rows of the TFM (feasibility_workers.tfm.endpoint_check: with RobotConfig.box_count
 > 1 a stance foot must stay in one box of its leg, a swing foot lie in any) evaluated for many poses in one
 vectorised pass; the TFM still decides every proposal.
+
+With `max_move_xy` (PileMDP passes the friction bound of a TFM-checked step, EnvConfig.reach_within_friction)
+every move the search substitutes stays that far along x and y: its grid spans ±max_move_xy instead of the
+action scale, and shortened moves beyond it are not tried.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from common.robot import Hexapod, euler_to_matrix
 from common.terrain import Terrain
 
 GRID_XY = np.linspace(-1.0, 1.0, 9)
-"""ΔCoM x and y of the search grid, in action units (fractions of EnvConfig.max_dcom_xy): 10 mm apart."""
+"""ΔCoM x and y of the search grid, in action units (fractions of EnvConfig.max_dcom_xy, or of max_move_xy
+when that is smaller): 10 mm apart at the default scale."""
 GRID_Z = np.array([-1.0, -0.5, 0.0, 0.5, 1.0])
 """ΔCoM z of the search grid, in action units."""
 SHRINK = (0.75, 0.5, 0.25)
@@ -37,9 +42,11 @@ LANDING_OPTIONS = 4
 class ReachSearch:
     """Vectorised endpoint kinematics of one state over many body moves."""
 
-    def __init__(self, robot: Hexapod, scale: np.ndarray):
+    def __init__(self, robot: Hexapod, scale: np.ndarray, max_move_xy: float = np.inf):
         self.robot = robot
-        self.scale = np.asarray(scale, dtype=float)  # action units → (dx, dy, dz, droll, dpitch)
+        self.scale = np.array(scale, dtype=float)  # grid units → (dx, dy, dz, droll, dpitch)
+        self.max_move_xy = float(max_move_xy)
+        self.scale[:2] = np.minimum(self.scale[:2], self.max_move_xy)
         gx, gy, gz = np.meshgrid(GRID_XY, GRID_XY, GRID_Z, indexing="ij")
         self.grid = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)  # (G, 3) action units
 
@@ -93,7 +100,8 @@ class ReachSearch:
         a = d / self.scale
         order = np.argsort(np.sum((self.grid - a[:3]) ** 2, axis=1), kind="stable")
         grid = self.grid[order]
-        return [np.array(SHRINK)[:, None] * d[None],
+        shrunk = np.array(SHRINK)[:, None] * d[None]
+        return [shrunk[np.all(np.abs(shrunk[:, :2]) <= self.max_move_xy, axis=1)],
                 np.hstack([grid, np.broadcast_to(a[3:], (len(grid), 2))]) * self.scale,
                 np.hstack([grid, np.zeros((len(grid), 2))]) * self.scale]
 

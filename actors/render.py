@@ -17,7 +17,7 @@ import numpy as np
 
 from actors.episode import StepRecord, checkpoint_policy, greedy_policy, random_policy, record_episode
 from actors.mdp import BOUNDARY, PileMDP
-from common.config import EnvConfig, checkpoint_env, with_switches
+from common.config import REGIMES, EnvConfig, checkpoint_env, regime_robot, with_switches
 from common.robot import euler_to_matrix
 
 LEG_COLOURS = ("tab:red", "tab:orange", "tab:olive", "tab:green", "tab:cyan", "tab:purple")
@@ -97,6 +97,8 @@ def main(argv=None) -> int:
                     help="random, greedy (sampling baseline) or a checkpoint path (its run's MDP switches apply)")
     ap.add_argument("--deterministic", action="store_true", help="checkpoint policy: mean actions, not samples")
     ap.add_argument("--steps", type=int, default=300, help="episode cap (default %(default)s)")
+    ap.add_argument("--regime", default="default", choices=sorted(REGIMES),
+                    help="the robot's regime (common.config.REGIMES; default %(default)s)")
     ap.add_argument("--out", default="plan.png", help="PNG to write (default %(default)s)")
     args = ap.parse_args(argv)
 
@@ -107,7 +109,8 @@ def main(argv=None) -> int:
         from common import checkpoint as ckpt
 
         switches = checkpoint_env(ckpt.load(args.policy))
-    cfg = with_switches(EnvConfig(kind=args.env, n_piles=args.piles, feasibility=args.feasibility), switches)
+    cfg = with_switches(EnvConfig(kind=args.env, n_piles=args.piles, feasibility=args.feasibility,
+                                  robot=regime_robot(args.regime)), switches)
     mdp = PileMDP(cfg)
     checker = make_checker(cfg)
     if args.policy == "random":
@@ -118,7 +121,8 @@ def main(argv=None) -> int:
         act = checkpoint_policy(args.policy, deterministic=args.deterministic)
     records = record_episode(mdp, mdp.reset(args.seed), act, checker, args.steps)
     info = summary(records)
-    title = f"{args.env}, {args.piles} piles, seed {args.seed}, {args.policy} policy: " + (
+    regime = "" if args.regime == "default" else f", {args.regime} regime"
+    title = f"{args.env}, {args.piles} piles{regime}, seed {args.seed}, {args.policy} policy: " + (
         f"reached in {info['steps']} steps" if info["success"] else f"{info['accepted']}/{info['steps']} accepted"
     )
     plot_episode(mdp, records, args.out, title)

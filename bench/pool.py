@@ -8,6 +8,9 @@ second for each M and the ratio to M = 1. The last line is JSON. By default the 
 need the NLP once the certificate runs (`bench.requests.nlp_requests`: hard requests the certificate cannot
 decide, each a solve on the worker); `--source recorded` replays what the pile MDP proposes (nearly all
 certified, so it measures the bus more than the solver), `--source synthetic` the flat-ground `make_requests`.
+`--regime dynamic` (common.config.REGIMES) starts the workers in that regime and replays its MDP's proposals:
+`--source nlp` those the actors' stages (refutation, certificate) leave to the pool, `--source recorded` all
+that pass the endpoint check; the summary's `stages` says how the pool decided them.
 
 The load generator is the router: its `Dispatcher` runs on the router's own session, so a request crosses one
 link each way (generator → worker), as cheap as Zenoh gets. `--via-router` instead gives the generator a client
@@ -31,18 +34,19 @@ from contextlib import nullcontext
 
 from bench.requests import make_requests, nlp_requests, record_requests
 from common.bus import Bus, free_endpoint, open_session, router
+from common.config import REGIMES, regime_robot
 from common.lifecycle import cpu_seconds, machine_busy_seconds
 from common.transition import TransitionRequest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def spawn_worker(endpoint: str, run: str, wid: str, quiet: bool = True) -> subprocess.Popen:
+def spawn_worker(endpoint: str, run: str, wid: str, quiet: bool = True, regime: str = "default") -> subprocess.Popen:
     """Start `python -m feasibility_workers.worker` (a fresh interpreter: no fork of a Zenoh session)."""
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = subprocess.DEVNULL if quiet else None
     return subprocess.Popen([sys.executable, "-m", "feasibility_workers.worker", "--endpoint", endpoint,
-                             "--run", run, "--id", wid], env=env, cwd=ROOT, stdout=out)
+                             "--run", run, "--id", wid, "--regime", regime], env=env, cwd=ROOT, stdout=out)
 
 
 def stop_workers(procs: list[subprocess.Popen], timeout: float = 10.0) -> list[int]:
@@ -60,9 +64,9 @@ def stop_workers(procs: list[subprocess.Popen], timeout: float = 10.0) -> list[i
     return codes
 
 
-def replay(dispatcher, requests: list[TransitionRequest], concurrency: int) -> tuple[float, dict]:
-    """Send every request with at most `concurrency` outstanding; (wall time s, reason counts)."""
-    t0, nxt, done, reasons = time.perf_counter(), 0, 0, {}
+def replay(dispatcher, requests: list[TransitionRequest], concurrency: int) -> tuple[float, dict, dict]:
+    """Send every request with at most `concurrency` outstanding; (wall time s, reason counts, stage counts)."""
+    t0, nxt, done, reasons, stages = time.perf_counter(), 0, 0, {}, {}
     while done < len(requests):
         while nxt < len(requests) and nxt - done < concurrency:
             dispatcher.submit(nxt, requests[nxt])
@@ -70,16 +74,20 @@ def replay(dispatcher, requests: list[TransitionRequest], concurrency: int) -> t
         for _, res in dispatcher.poll(timeout=0.5):
             done += 1
             reasons[res.reason.value] = reasons.get(res.reason.value, 0) + 1
-    return time.perf_counter() - t0, reasons
+            stage = getattr(res.stage, "value", str(res.stage))
+            stages[stage] = stages.get(stage, 0) + 1
+    return time.perf_counter() - t0, reasons, stages
 
 
-def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1, hub: Bus | None = None) -> dict:
-    """Start m workers, replay `requests` `repeat` times, keep the fastest replay (others may load the CPU).
-    hub: the router's session (listening on `endpoint`) to dispatch from; None: a client session of its own."""
+def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1, hub: Bus | None = None,
+          regime: str = "default") -> dict:
+    """Start m workers (in `regime`), replay `requests` `repeat` times, keep the fastest replay (others may load
+    the CPU). hub: the router's session (listening on `endpoint`) to dispatch from; None: a client session of its
+    own."""
     from actors.dispatcher import Dispatcher
 
     run = f"bench{m}_{os.getpid()}_{time.monotonic_ns()}"
-    procs = [spawn_worker(endpoint, run, f"w{i}") for i in range(m)]
+    procs = [spawn_worker(endpoint, run, f"w{i}", regime=regime) for i in range(m)]
     try:
         with (open_session(endpoint) if hub is None else nullcontext(hub)) as bus, Dispatcher(bus, run) as d:
             if not d.wait_for_workers(m, timeout=60):
@@ -88,18 +96,18 @@ def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1, hu
             best = None
             for _ in range(repeat):
                 cpu0, wcpu0, busy0 = time.process_time(), [cpu_seconds(p.pid) for p in procs], machine_busy_seconds()
-                wall, reasons = replay(d, requests, concurrency)
+                wall, reasons, stages = replay(d, requests, concurrency)
                 cpu = time.process_time() - cpu0  # this process: dispatcher + router + Zenoh threads
                 wcpu = [cpu_seconds(p.pid) - c for p, c in zip(procs, wcpu0)]
                 others = machine_busy_seconds() - busy0 - cpu - sum(wcpu)  # everything else on the machine
                 if best is None or wall < best[0]:
-                    best = (wall, reasons, cpu, wcpu, others)
-            wall, reasons, cpu, wcpu, others = best
+                    best = (wall, reasons, stages, cpu, wcpu, others)
+            wall, reasons, stages, cpu, wcpu, others = best
             st = d.stats()
     finally:
         codes = stop_workers(procs)
     return {"workers": m, "requests": len(requests), "wall_s": wall, "req_s": len(requests) / wall,
-            "reasons": reasons, "retries": st["retries"], "exit_codes": codes,
+            "reasons": reasons, "stages": stages, "retries": st["retries"], "exit_codes": codes,
             "bench_cpu_ms_per_req": 1e3 * cpu / len(requests),
             "worker_cpu_ms_per_req": 1e3 * sum(wcpu) / len(requests),
             "worker_cpu_fraction": [round(c / wall, 3) for c in wcpu],
@@ -115,11 +123,11 @@ def _router_process(endpoint: str) -> subprocess.Popen:
     return p
 
 
-def serial_rate(requests) -> float:
+def serial_rate(requests, robot=None) -> float:
     """In-process TFM rate on this core (no bus), for reference."""
     from feasibility_workers.tfm import TFM
 
-    tfm = TFM()
+    tfm = TFM(robot)
     t0 = time.perf_counter()
     for r in requests:
         tfm.check(r)
@@ -139,12 +147,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the request set")
     ap.add_argument("--repeat", type=int, default=1, help="replays per pool size; the fastest is reported")
     ap.add_argument("--serial", action="store_true", help="also measure the in-process TFM rate")
+    ap.add_argument("--regime", default="default", choices=sorted(REGIMES),
+                    help="the robot's regime (common.config.REGIMES) of the workers and of the recorded requests")
     ap.add_argument("--via-router", action="store_true",
                     help="dispatch from a client session of the router (two links each way, like deploy.local)")
     ap.add_argument("--router-process", action="store_true",
                     help="run the router as a subprocess (python -m deploy.router); implies --via-router")
     args = ap.parse_args(argv)
-    make = {"nlp": nlp_requests, "recorded": record_requests,
+    robot = None if args.regime == "default" else regime_robot(args.regime)
+    make = {"nlp": lambda n, seed: nlp_requests(n, seed=seed, robot=robot),
+            "recorded": lambda n, seed: record_requests(n, seed=seed, robot=robot),
             "synthetic": lambda n, seed: make_requests(n, seed=seed, scale=args.scale)}[args.source]
     requests = make(args.requests, seed=args.seed)
     endpoint = free_endpoint()
@@ -153,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for m in args.workers:
             own = None if args.router_process or args.via_router else hub
-            rows[m] = bench(endpoint, m, requests, args.concurrency, args.repeat, hub=own)
+            rows[m] = bench(endpoint, m, requests, args.concurrency, args.repeat, hub=own, regime=args.regime)
             print(f"{m} worker(s): {rows[m]['req_s']:.1f} req/s  {rows[m]}", flush=True)
     finally:
         if args.router_process:
@@ -164,14 +176,15 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"req_s": {m: round(r["req_s"], 1) for m, r in rows.items()},
                "ratio": {m: round(r["req_s"] / base, 3) for m, r in rows.items()},
                "requests": args.requests, "concurrency": args.concurrency,
-               "reasons": rows[max(rows)]["reasons"], "via_router": bool(args.via_router or args.router_process),
-               "requests_source": args.source,
+               "reasons": rows[max(rows)]["reasons"], "stages": rows[max(rows)]["stages"],
+               "via_router": bool(args.via_router or args.router_process),
+               "requests_source": args.source, "regime": args.regime,
                "bench_cpu_ms_per_req": {m: round(r["bench_cpu_ms_per_req"], 3) for m, r in rows.items()},
                "worker_cpu_ms_per_req": {m: round(r["worker_cpu_ms_per_req"], 3) for m, r in rows.items()},
                "other_load_cores": {m: round(r["other_load_cores"], 2) for m, r in rows.items()},
                "load_avg_1min": round(os.getloadavg()[0], 2)}
     if args.serial:
-        summary["serial_req_s"] = round(serial_rate(requests[:200]), 1)
+        summary["serial_req_s"] = round(serial_rate(requests[:200], robot), 1)
     print(json.dumps(summary))
     return 0
 

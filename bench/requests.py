@@ -38,11 +38,13 @@ def make_requests(n: int, seed: int = 0, scale: float = 0.012, com=(0.6, 0.6, 0.
     return out
 
 
-def record_requests(n: int, seed: int = 0, kinds=("E1", "E2", "E3")) -> list[TransitionRequest]:
+def record_requests(n: int, seed: int = 0, kinds=("E1", "E2", "E3"), robot: RobotConfig | None = None
+                    ) -> list[TransitionRequest]:
     """n transitions that the pile MDP proposes and that pass the endpoint (kinematic) check, i.e. what actors
-    send to the pool, split over `kinds` (600 piles). The walk is bench.tfm's (seeded random actions: log-uniform
-    motion amplitude ≥ 0.03, in-box footholds with probability 0.5); a step that passes is committed as feasible
-    (the NLP has rejected none such in training) so the requests come from states all along episodes."""
+    send to the pool, split over `kinds` (600 piles), for `robot` (default: RobotConfig(); its step duration is
+    the requests'). The walk is bench.tfm's (seeded random actions: log-uniform motion amplitude ≥ 0.03,
+    in-box footholds with probability 0.5); a step that passes is committed as feasible (in the default regime
+    the NLP has rejected none such in training) so the requests come from states all along episodes."""
     from actors.mdp import PileMDP
     from bench.tfm import draw_action
     from common.config import EnvConfig
@@ -50,7 +52,7 @@ def record_requests(n: int, seed: int = 0, kinds=("E1", "E2", "E3")) -> list[Tra
 
     out: list[TransitionRequest] = []
     for j, kind in enumerate(kinds):
-        mdp = PileMDP(EnvConfig(kind=kind, n_piles=600))
+        mdp = PileMDP(EnvConfig(kind=kind, n_piles=600, robot=robot or RobotConfig()))
         check = TFM(mdp.cfg.robot, mdp.cfg.tfm).kinematic_check
         rng = np.random.default_rng([seed, j])
         state = mdp.reset(int(rng.integers(2**31)))
@@ -66,14 +68,19 @@ def record_requests(n: int, seed: int = 0, kinds=("E1", "E2", "E3")) -> list[Tra
     return out
 
 
-def nlp_requests(n: int, seed: int = 0) -> list[TransitionRequest]:
-    """n hard requests that neither the refutation nor the certificate can decide, i.e. requests that need the
-    NLP (what the worker pool still solves once actors decide the rest)."""
+def nlp_requests(n: int, seed: int = 0, robot: RobotConfig | None = None) -> list[TransitionRequest]:
+    """n requests that neither the refutation nor the certificate can decide, i.e. requests that need the NLP
+    (what the worker pool still solves once actors decide the rest). robot None: hard requests of the default
+    robot (`hard_requests`: its MDP's own proposals nearly never need the NLP); a robot (a regime's): its MDP's
+    recorded proposals (`record_requests`) that its TFM's stages before the NLP leave undecided."""
     from feasibility_workers.tfm import TFM
 
-    tfm, out, k = TFM(), [], 0
+    tfm, out, k = TFM(robot), [], 0
     while len(out) < n:
-        out += [r for r in hard_requests(max(2 * (n - len(out)), 8), seed=seed + 1000 * k) if tfm.pre_decide(r) is None]
+        more = max(2 * (n - len(out)), 8)
+        batch = (hard_requests(more, seed=seed + 1000 * k) if robot is None
+                 else record_requests(4 * more, seed=seed + 1000 * k, robot=robot))
+        out += [r for r in batch if tfm.pre_decide(r) is None]
         k += 1
     return out[:n]
 

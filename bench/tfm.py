@@ -13,7 +13,9 @@ NLP's rejections the refutation decided without it), `cert_median_ms`, `check_me
 `nlp_median_ms` (the NLP alone), `speedup` = nlp / check, `cert_nlp_disagree` (fast vs NLP alone: 0 when the
 stages change no verdict), `false_feasible` and `agreement` against the reference mode. `--hard N` adds the same
 figures on N requests of `bench.requests.hard_requests` (short steps, CoM at the box limits, large attitude
-changes, μ cycled through the configured value, 0.2 and 0.1) under "hard".
+changes, μ cycled through the configured value, 0.2 and 0.1) under "hard". `--walk-mdp` picks whose proposals
+are walked: a run's MDP without the TFM (default, what a kinematics-only planner proposes) or with it (in the
+dynamic regime its repairs stay within the friction bound, EnvConfig.reach_within_friction).
 
 Action distribution. Uniform actions in (−1, 1)⁸ almost never pass the endpoint boxes (a full-scale action moves
 the CoM further than the stance boxes' radial half-size allows, and a uniform selector often picks a pile outside
@@ -110,7 +112,7 @@ def measure(req, fast: TFM, nlp_only: TFM, reference: TFM, mu=None) -> dict:
 
 def walk(kind: str, n: int, seed: int, fast: TFM, nlp_only: TFM, reference: TFM, args) -> list[dict]:
     """n checked transitions on terrain `kind`; episodes restart on success, truncation or leaving the field."""
-    mdp = PileMDP(EnvConfig(kind=kind, n_piles=600, robot=bench_robot(args)))
+    mdp = PileMDP(EnvConfig(kind=kind, n_piles=600, robot=bench_robot(args), feasibility=args.walk_mdp))
     rng = np.random.default_rng([seed, KINDS.index(kind)])
     state = mdp.reset(int(rng.integers(2**31)))
     rows = []
@@ -227,6 +229,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--regime", default="default", choices=sorted(REGIMES),
                     help="the robot's regime (common.config.REGIMES): its step duration and friction decide both "
                          "the MDP's requests and the TFMs (default %(default)s)")
+    ap.add_argument("--walk-mdp", default="kinematic", choices=["kinematic", "tfm"],
+                    help="the MDP whose proposals are checked: that of a run without the TFM (default: what a "
+                         "kinematics-only planner proposes) or with it; they differ only where the TFM's friction "
+                         "bound caps the MDP's repairs (EnvConfig.reach_within_friction, the dynamic regime)")
     ap.add_argument("--hard", type=int, default=0,
                     help="also measure N requests of bench.requests.hard_requests (reported under \"hard\")")
     args = ap.parse_args(argv)
@@ -239,7 +245,7 @@ def main(argv=None) -> dict:
         rows += walk(kind, args.n // len(KINDS) + (i < args.n % len(KINDS)), args.seed, fast, nlp_only, reference,
                      args)
     s = summarise(rows, fast.build_s)
-    s["regime"], s["friction"] = args.regime, robot.friction
+    s["regime"], s["friction"], s["walk_mdp"] = args.regime, robot.friction, args.walk_mdp
     print_human(rows, s, f"TFM fast mode on MDP transitions (E1/E2/E3, 600 piles, regime {args.regime}: "
                          f"T = {s['duration_s']} s, mu = {robot.friction})")
     if args.hard:

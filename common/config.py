@@ -82,7 +82,9 @@ never rejects a move the kinematic boxes accept. "dynamic": a fast gait (T = 0.1
 second) on wet piles (μ = 0.15, rubber on wet wood or steel): the friction cones decide. Measured on the
 one-box kinematic-only policies shipped before RobotConfig.box_count (validation seed 2, Np 600, 20 episodes):
 the share of their accepted transitions that the full TFM of the regime accepts is 0.61 on E3 (0.87 at
-T = 0.15 s, μ = 0.15; 0.81 at T = 0.12 s, μ = 0.2), against 1.0 in the default regime."""
+T = 0.15 s, μ = 0.15; 0.81 at T = 0.12 s, μ = 0.2), against 1.0 in the default regime. The shipped
+kinematic-only policies: 0.02 on E1, 0.43 on E3 (evaluation seed 1, Np 600, 100 episodes), while the TFM
+policies trained in it (checkpoints/dynamic) reach every target there (README, "Where the dynamics decide")."""
 
 
 def regime_robot(regime: str) -> "RobotConfig":
@@ -224,6 +226,13 @@ class EnvConfig:
     the cap in its failed Np 400 validation episodes: with the body boxed in, the rank-0 piles were the ones the
     feet stood on. It took that policy from 73 % to 88 % success there (validation seed 2, 100 episodes, no
     retraining). False: a boxed-in step stays in place and lands where the selectors say."""
+    reach_within_friction: bool = True
+    """Not in the paper (issue 13). With the TFM deciding, the moves the MDP substitutes for the policy's
+    (reach_projection, stall_escape) and those best_landing weighs stay within 0.9 of the friction bound of one
+    step along x and y (feasibility_workers.refutation.friction_reach: ~0.5 m at the default robot, so nothing
+    changes there; 9.5 mm in the dynamic regime, where the search grid's 10 mm spacing made every substituted
+    move one the TFM refutes, and a deterministic policy then repeated it until the cap: 14 of 20 E1/600
+    episodes of a default-regime policy). False: the grid spans the action scale, as with the kinematic checker."""
     cramped_landing: float = 0.5
     """Not in the paper (issue 16). When the body covers less than this fraction of the horizontal move the
     action asked for (the stance boxes or the reach repair cut it), the swing feet land as in stall_escape's

@@ -1,9 +1,11 @@
 """The paper's Table 2, re-measured next to the published numbers (`python -m deploy.table2`).
 
     python -m deploy.table2 [--checkpoints checkpoints] [--episodes 100] [--seed 1] \\
-        [--out-md table2.md] [--out-json table2.json] [--workers K] [--max-steps 300]
+        [--out-md table2.md] [--out-json table2.json] [--workers K] [--max-steps 300] [--regime dynamic] \
+        [--piles 600,500,400]
 
-Grid: E1, E2, E3 × Np 600 / 500 / 400 × policy trained with / without the TFM, plus E4 (its one fixed course).
+Grid: E1, E2, E3 × Np 600 / 500 / 400 (or the --piles rows) × policy trained with / without the TFM, plus E4
+(its one fixed course).
 Each cell is `deploy.evaluate.evaluate` (same protocol and seeds). The policy of a cell is
 <checkpoints>/<ENV>_<tfm|kinematic>/checkpoint.pt, one per environment and training mode, evaluated at every Np.
 A TFM-trained policy is evaluated with the TFM; a kinematic-trained one with the kinematic model, and its ATR
@@ -62,7 +64,7 @@ def checkpoint_for(root: str, env: str, mode: str) -> tuple[str | None, str, str
 
 
 def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps: int,
-             sample: bool = False, regime: str = "default") -> dict:
+             sample: bool = False, regime: str = "default", piles_grid: tuple[int, ...] = PILES) -> dict:
     cells, notes = [], []
     for env in (*ENVS, "E4"):
         for mode in MODES:
@@ -70,7 +72,7 @@ def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps
             if note:
                 notes.append(note)
             switches = mdp_switches(path) if path is not None else None
-            for piles in (PILES if env != "E4" else (600,)):
+            for piles in (piles_grid if env != "E4" else (600,)):
                 cell = {"env": env, "piles": piles if env != "E4" else None, "trained": mode, "evaluated": mode,
                         "policy_env": policy_env, "checkpoint": path, "paper": PAPER.get((piles, env, mode)),
                         "switches": switches, "ours": None}
@@ -84,7 +86,7 @@ def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps
                         notes.append(f"{env} {where} {MODE_LABEL[mode]}: evaluation failed: {exc}")
                 cells.append(cell)
     config = {"checkpoints": root, "episodes": episodes, "seed": seed, "max_steps": max_steps,
-              "sample": sample, "regime": regime}
+              "sample": sample, "regime": regime, "piles": list(piles_grid)}
     return {"config": config, "cells": cells, "notes": notes}
 
 
@@ -120,6 +122,7 @@ def markdown(result: dict) -> str:
     c = result["config"]
     find = {(x["env"], x["piles"], x["trained"]): x for x in result["cells"]}
     cols = [(env, mode) for env in ENVS for mode in MODES]
+    grid = c.get("piles", PILES)
     lines = [
         f"# Table 2: ours (paper)\n\n{c['episodes']} episodes per cell, evaluation seed {c['seed']}, "
         f"{'sampled actions (not the paper protocol)' if c.get('sample') else 'deterministic policy'}, "
@@ -130,7 +133,7 @@ def markdown(result: dict) -> str:
         "| Np | Metric | " + " | ".join(f"{e} {MODE_LABEL[m]}" for e, m in cols) + " |",
         "|---|---|" + "---|" * len(cols),
     ]
-    for piles in PILES:
+    for piles in grid:
         for metric in METRICS:
             row = [_cell(metric, find.get((e, piles, m))) for e, m in cols]
             lines.append(f"| {piles if metric == 'AER' else ''} | {metric} | " + " | ".join(row) + " |")
@@ -139,7 +142,7 @@ def markdown(result: dict) -> str:
               "stepping in place (the body unmoved for the last 20 steps, each accepted); wandering: the cap reached "
               "while moving; boundary: stuck on leaving the field.", "",
               "| Np | " + " | ".join(f"{e} {MODE_LABEL[m]}" for e, m in cols) + " |", "|---|" + "---|" * len(cols)]
-    for piles in PILES:
+    for piles in grid:
         lines.append(f"| {piles} | " + " | ".join(_taxonomy(find.get((e, piles, m))) for e, m in cols) + " |")
     lines += ["", "## E4 (fixed course; the paper gives no numbers)", "",
               "| Metric | " + " | ".join(MODE_LABEL[m] for m in MODES) + " |", "|---|" + "---|" * len(MODES)]
@@ -179,10 +182,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sample", action="store_true", help="sampled instead of deterministic actions (deploy.evaluate)")
     ap.add_argument("--regime", default="default", choices=sorted(REGIMES),
                     help="the robot's regime (common.config.REGIMES): evaluate checkpoints trained in it")
+    ap.add_argument("--piles", default=",".join(map(str, PILES)),
+                    help="the Np rows to evaluate, a subset of %(default)s (E4 has its one course)")
     a = ap.parse_args(argv)
     if a.episodes < 1:
         ap.error("--episodes must be at least 1")
-    result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, a.max_steps, a.sample, a.regime)
+    try:
+        grid = tuple(int(x) for x in a.piles.split(","))
+    except ValueError:
+        grid = ()
+    if not grid or any(n not in PILES for n in grid):
+        ap.error(f"--piles must list values among {','.join(map(str, PILES))}, got {a.piles!r}")
+    result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, a.max_steps, a.sample, a.regime, grid)
     md = markdown(result)
     for path, text in ((a.out_md, md), (a.out_json, json.dumps(result, indent=1))):
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

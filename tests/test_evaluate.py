@@ -259,3 +259,73 @@ def test_the_mdp_switches_a_checkpoint_trained_under_apply_and_set_overrides_the
                     "--feasibility", "kinematic", "--quiet", "--out", str(out), "--set", "env.cramped_landing=0"]) == 0
     assert json.loads(out.read_text())["config"]["mdp_switches"] == {"count_stalls": False, "cramped_landing": 0.0,
                                                                      "robot.box_count": 2}
+
+
+def test_legs_reports_each_policy_in_the_mode_it_was_trained(tmp_path, capsys):
+    """deploy.legs (Fig. 6): each checkpoint walks the same episodes decided the way it was trained; every stance
+    foot of an accepted state has its coxa angle within the joint's ±45°; the picture and JSON are written."""
+    from deploy import legs
+
+    out_json, out_png = tmp_path / "legs.json", tmp_path / "legs.png"
+    argv = ["--checkpoint", os.path.join(SHIPPED, "E3_tfm"), os.path.join(SHIPPED, "E3_kinematic"), "--env", "E3",
+            "--episodes", "1", "--seed", "4", "--out-json", str(out_json), "--out-png", str(out_png)]
+    assert legs.main(argv) == 0
+    data = json.loads(out_json.read_text())
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == data
+    pol = data["policies"]
+    assert [p["feasibility"] for p in pol.values()] == ["tfm", "kinematic"]
+    for p in pol.values():
+        assert sorted(p["legs"]) == ["1", "2", "3", "4", "5", "6"]
+        for leg in p["legs"].values():
+            assert leg["samples"] > 0 and leg["coxa_out_of_range"] == 0 and leg["coxa_deg_max_abs"] <= 45.0 + 1e-6
+    assert out_png.stat().st_size > 10_000
+    assert legs.main(["--checkpoint", str(tmp_path / "missing.pt")]) == 2
+
+
+def test_table2_piles_rows(checkpoint, tmp_path, capsys):
+    """deploy.table2 --piles 600 evaluates and prints the Np 600 row only; a density outside the paper's grid is
+    refused before anything runs."""
+    from deploy import table2
+
+    os.makedirs(tmp_path / "E1_tfm")
+    os.symlink(checkpoint, tmp_path / "E1_tfm" / "checkpoint.pt")
+    out = ["--out-md", str(tmp_path / "t.md"), "--out-json", str(tmp_path / "t.json")]
+    assert table2.main(["--checkpoints", str(tmp_path), "--episodes", "1", "--max-steps", "3", "--workers", "1",
+                        "--piles", "600", *out]) == 0
+    result = json.loads((tmp_path / "t.json").read_text())
+    assert [(c["env"], c["piles"]) for c in result["cells"] if c["ours"] is not None] == [("E1", 600)]
+    rows = [line.split("|")[1].strip() for line in (tmp_path / "t.md").read_text().split("## Failure")[0].splitlines()
+            if line.startswith("| ") and line.split("|")[1].strip().isdigit()]
+    assert rows == ["600"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        table2.main(["--checkpoints", str(tmp_path), "--piles", "700", *out])
+    assert "--piles must list values among 600,500,400" in capsys.readouterr().err
+
+
+def test_warmstart_scales_the_body_moves_only(tmp_path):
+    """deploy.warmstart: the new run's policy has the ΔCoM x, y pre-tanh means of the source times the factor
+    and the set exploration σ there; every other mean (z, attitude, the foothold selectors fed by O1 through FC4)
+    and σ are the source's. An existing run is not overwritten without --force."""
+    import torch
+    from tensordict import TensorDict
+
+    from common.policy import action_distribution_params, load_checkpoint_actor
+    from deploy import warmstart
+
+    src = os.path.join(SHIPPED, "E1_tfm")
+    assert warmstart.main(["--from", src, "--to", str(tmp_path / "run"), "--move-scale", "0.1",
+                           "--log-std-xy", "-2.3"]) == 0
+    mdp = PileMDP(EnvConfig(kind="E1", n_piles=400))
+    obs = [mdp.observe(mdp.reset(s)) for s in range(3)]
+    td = TensorDict({k: torch.from_numpy(np.stack([o[k] for o in obs])) for k in obs[0]}, batch_size=[3])
+    before = action_distribution_params(load_checkpoint_actor(os.path.join(src, "checkpoint.pt")), td)
+    after = action_distribution_params(load_checkpoint_actor(str(tmp_path / "run" / "checkpoint.pt")), td)
+    with torch.no_grad():
+        assert torch.allclose(after[0][:, :2], 0.1 * before[0][:, :2], atol=1e-6)
+        assert torch.allclose(after[0][:, 2:], before[0][:, 2:], atol=1e-5)
+        assert torch.allclose(after[1][:, :2], torch.full((3, 2), float(np.exp(-2.3))), atol=1e-6)
+        assert torch.equal(after[1][:, 2:], before[1][:, 2:])
+    assert warmstart.main(["--from", src, "--to", str(tmp_path / "run"), "--move-scale", "0.5"]) == 2
+    with pytest.raises(SystemExit):
+        warmstart.main(["--from", src, "--to", str(tmp_path / "other"), "--move-scale", "0"])

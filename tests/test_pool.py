@@ -360,6 +360,22 @@ def test_recorded_requests_are_what_actors_send(tfm):
     assert all((a.com1 == b.com1).all() and (a.swing_feet == b.swing_feet).all() for a, b in zip(reqs, again))
 
 
+def test_regime_requests_are_left_to_the_pool():
+    """bench.pool --regime dynamic replays that regime's MDP proposals which the actors' stages before the NLP
+    (refutation, certificate) leave undecided: each has the regime's step duration and costs its TFM a solve."""
+    from bench.requests import nlp_requests
+    from common.config import regime_robot
+    from common.transition import Stage
+    from feasibility_workers.tfm import TFM
+
+    robot = regime_robot("dynamic")
+    reqs = nlp_requests(3, seed=1, robot=robot)
+    tfm = TFM(robot)
+    assert len(reqs) == 3 and all(r.duration == robot.step_duration for r in reqs)
+    assert all(tfm.kinematic_check(r).feasible and tfm.pre_decide(r) is None for r in reqs)
+    assert {tfm.check(r).stage for r in reqs} == {Stage.NLP}
+
+
 def test_malformed_and_oversize_queries_do_not_wait_behind_solves(zenoh_hub, run_name, tfm, requests):
     """A worker busy with slow solves answers a malformed or oversize query at once: its reply arrives before
     the replies of the good queries sent just ahead of it, and the good ones are still answered."""

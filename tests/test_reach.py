@@ -277,3 +277,44 @@ def test_a_cramped_step_lands_where_the_next_step_gets_further():
             better += g_on > g_off
     assert better >= 10, better
     assert progress[True] > progress[False], progress
+
+
+def test_repairs_stay_within_the_friction_bound_where_the_tfm_decides():
+    """EnvConfig.reach_within_friction, dynamic regime: every move the MDP substitutes for a short move of the
+    policy stays within the friction bound of one step, so the TFM's refutation never rejects a repair (with the
+    search grid at the action scale, its nearest non-zero move is 10 mm, beyond the bound of ~9.5 mm). Episodes
+    start alike whatever decides them, and the default regime is unchanged by the switch."""
+    from common.config import regime_robot
+    from common.transition import Stage
+    from feasibility_workers.refutation import friction_reach
+    from feasibility_workers.tfm import TFM
+
+    robot = regime_robot("dynamic")
+    bound = friction_reach(robot.step_duration, robot.friction, 10, robot.gravity, 1e-5)
+    mdps = {k: PileMDP(EnvConfig(kind="E2", n_piles=400, robot=robot, **kw)) for k, kw in
+            {"capped": {}, "grid": dict(reach_within_friction=False), "kinematic": dict(feasibility="kinematic")}.items()}
+    assert mdps["capped"].reach.scale[0] < bound < mdps["grid"].reach.scale[0] == mdps["kinematic"].reach.scale[0]
+    tfm, rng = TFM(robot), np.random.default_rng(5)
+    repaired = {"capped": 0, "grid": 0}
+    refuted = {"capped": 0, "grid": 0}
+    for seed in range(30):
+        starts = [m.reset(seed) for m in mdps.values()]
+        assert all(np.array_equal(s.com, starts[0].com) and np.array_equal(s.feet, starts[0].feet) for s in starts)
+        action = np.concatenate([rng.uniform(-0.15, 0.15, 2), np.zeros(3), rng.uniform(-1, 1, 3)])  # ≤ 6 mm
+        for k in repaired:
+            prop = mdps[k].propose(starts[0], action)
+            if prop.repaired:
+                repaired[k] += 1
+                move = np.abs(prop.com[:2] - starts[0].com[:2])
+                verdict = tfm.pre_decide(prop.request, certify=False)
+                refuted[k] += verdict is not None and verdict.stage == Stage.REFUTATION
+                if k == "capped":
+                    assert move.max() <= 0.9 * bound + 1e-12, move
+    assert repaired["capped"] >= 3 and refuted["capped"] == 0, (repaired, refuted)
+    assert refuted["grid"] >= 1, (repaired, refuted)
+    default = [PileMDP(EnvConfig(kind="E2", n_piles=400, reach_within_friction=v)) for v in (True, False)]
+    for seed in range(10):
+        s = default[0].reset(seed)
+        a = np.concatenate([rng.uniform(-1, 1, 5), rng.uniform(-1, 1, 3)])
+        p, q = (m.propose(s, a) for m in default)
+        assert np.array_equal(p.com, q.com) and np.array_equal(p.swing_piles, q.swing_piles)
