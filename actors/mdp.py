@@ -129,8 +129,8 @@ class PileMDP:
             return np.inf
         from feasibility_workers.refutation import friction_reach
 
-        r = c.robot
-        return REPAIR_MARGIN * friction_reach(r.step_duration, r.friction, c.tfm.n_intervals, r.gravity, c.tfm.check_tol)
+        r, t = c.robot, c.tfm
+        return REPAIR_MARGIN * friction_reach(r.step_duration, r.friction, t.n_intervals, r.gravity, t.check_tol)
 
     # ----- reset (§4.2) ----------------------------------------------------------------------------------------
     def reset(self, seed: int) -> State:

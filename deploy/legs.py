@@ -8,9 +8,9 @@ run's MDP switches, the seeds of `episode_seed`), decided the way it was trained
 kinematic-only one by the endpoint check; `--feasibility` overrides both). At every state an episode passes
 through, each stance foot is taken in the body frame: its coxa angle (joint 1 of `Hexapod.joint_angles`, whose
 range is ±45°), and its offset from the leg's neutral foothold (the centre of its first kinematic box) along
-body x (`fore`) and along the way from the start to the target (`ahead`; positive: towards the target). The paper (§4.3, Fig. 6): with
-the TFM the coxa angles stay within their range, and on stairs (E3, E4) legs 2 and 5, the middle pair, are
-placed to the rear for stability.
+body x (`fore`) and along the way from the start to the target (`ahead`; positive: towards the target). The
+paper (§4.3, Fig. 6): with the TFM the coxa angles stay within their range, and on stairs (E3, E4) legs 2 and 5,
+the middle pair, are placed to the rear for stability.
 
 Prints per policy and leg the mean and spread of both, and the extreme coxa angle, as JSON (last line); the PNG
 shows every stance foothold in the body frame, one panel per policy (the coxa angles along one plan, Fig. 6

@@ -291,8 +291,8 @@ def test_repairs_stay_within_the_friction_bound_where_the_tfm_decides():
 
     robot = regime_robot("dynamic")
     bound = friction_reach(robot.step_duration, robot.friction, 10, robot.gravity, 1e-5)
-    mdps = {k: PileMDP(EnvConfig(kind="E2", n_piles=400, robot=robot, **kw)) for k, kw in
-            {"capped": {}, "grid": dict(reach_within_friction=False), "kinematic": dict(feasibility="kinematic")}.items()}
+    variants = {"capped": {}, "grid": dict(reach_within_friction=False), "kinematic": dict(feasibility="kinematic")}
+    mdps = {k: PileMDP(EnvConfig(kind="E2", n_piles=400, robot=robot, **kw)) for k, kw in variants.items()}
     assert mdps["capped"].reach.scale[0] < bound < mdps["grid"].reach.scale[0] == mdps["kinematic"].reach.scale[0]
     tfm, rng = TFM(robot), np.random.default_rng(5)
     repaired = {"capped": 0, "grid": 0}
