@@ -60,9 +60,9 @@ def policy_legs(checkpoint: str, env: str, piles: int, episodes: int, seed: int,
     """Walk `episodes` evaluation episodes with one checkpoint; per-leg statistics and the raw samples."""
     from actors.episode import record_episode
     from common import checkpoint as ckpt
-    from deploy.evaluate import build_context, episode_seed
+    from deploy.evaluate import build_context, episode_seed, validate
 
-    path = ckpt.resolve(checkpoint)
+    path, _ = validate(checkpoint, env, piles, episodes, feasibility or "tfm", 1, 300)  # ValueError if unusable
     trained = ckpt.load(path).get("extra", {}).get("train", {}).get("feasibility", "tfm")
     mode = feasibility or trained
     ctx = build_context(path, env, piles, mode, 300, regime=regime)

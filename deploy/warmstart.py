@@ -30,13 +30,14 @@ def scale_moves(state: dict, move_scale: float, log_std_xy: float | None) -> dic
     """The checkpoint state with the ΔCoM x, y means scaled (in place) and, optionally, their log σ set."""
     actor = state["actor"]
     o1w, o1b, fc4w = (PREFIX + "net.o1.weight", PREFIX + "net.o1.bias", PREFIX + "net.fc4.0.weight")
+    if actor[o1w].shape[0] != N_MOTION:
+        raise ValueError(f"O1 has {actor[o1w].shape[0]} outputs, expected {N_MOTION}: not a common.policy actor")
     width = actor[o1w].shape[1]  # FC4's input: [FC3 output (width), O1 output (N_MOTION), leg features]
     actor[o1w][:2] *= move_scale
     actor[o1b][:2] *= move_scale
     actor[fc4w][:, width:width + 2] /= move_scale
     if log_std_xy is not None:
         actor[PREFIX + "scale.state_independent_scale"][:2] = log_std_xy
-    assert actor[o1w].shape[0] == N_MOTION
     return state
 
 
