@@ -74,8 +74,7 @@ def replay(dispatcher, requests: list[TransitionRequest], concurrency: int) -> t
         for _, res in dispatcher.poll(timeout=0.5):
             done += 1
             reasons[res.reason.value] = reasons.get(res.reason.value, 0) + 1
-            stage = getattr(res.stage, "value", str(res.stage))
-            stages[stage] = stages.get(stage, 0) + 1
+            stages[res.stage.value] = stages.get(res.stage.value, 0) + 1
     return time.perf_counter() - t0, reasons, stages
 
 

@@ -85,10 +85,10 @@ def policy_legs(checkpoint: str, env: str, piles: int, episodes: int, seed: int,
                               "ahead_mm_mean": float(ahead.mean()), "ahead_mm_std": float(ahead.std()),
                               "behind_share": float(np.mean(ahead < 0))}
     return {"checkpoint": path, "feasibility": mode, "trained_with": trained, "episodes": episodes,
-            "success_rate": successes / episodes, "legs": legs, "_samples": samples}
+            "success_rate": successes / episodes, "legs": legs, "_samples": samples, "_robot": mdp.robot}
 
 
-def plot(results: dict, robot, out: str, title: str) -> None:
+def plot(results: dict, out: str, title: str) -> None:
     """One panel per policy: every stance foothold in the body frame, coloured by leg, with each leg's mean."""
     import matplotlib
 
@@ -98,7 +98,7 @@ def plot(results: dict, robot, out: str, title: str) -> None:
     names = list(results)
     fig, axes = plt.subplots(1, len(names), figsize=(5.5 * len(names), 5.6), squeeze=False)
     for ax, name in zip(axes[0], names):
-        res = results[name]
+        res, robot = results[name], results[name]["_robot"]
         for leg in range(6):
             b = np.array([b for lg, _, b, _ in res["_samples"] if lg == leg]) * 1e3
             if len(b):
@@ -154,9 +154,7 @@ def main(argv=None) -> int:
     summary = {"env": a.env, "piles": a.piles, "episodes": a.episodes, "seed": a.seed, "regime": a.regime,
                "policies": {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")} for k, v in results.items()}}
     if a.out_png:
-        from common.robot import Hexapod
-
-        plot(results, Hexapod(), a.out_png,
+        plot(results, a.out_png,
              f"{a.env}, Np {a.piles}, {a.regime} regime, seed {a.seed}, {a.episodes} episodes per policy")
     if a.out_json:
         with open(a.out_json, "w") as f:
