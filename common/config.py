@@ -110,6 +110,10 @@ class TerrainConfig:
     """E3: width of a stair step along the walking axis (x)."""
     stair_height: float = 25 * MM
     """E3: rise of each stair step."""
+    pile_radius: float = 12 * MM
+    """Radius of a pile's top, for executing plans in physics (`physics/`; the planner treats piles as points).
+    Neighbouring piles at the minimum spacing (30 mm) keep 6 mm between their rims; a 7 mm foot sphere stands
+    on the top while its centre is within this radius of the pile's axis."""
 
 
 @dataclass(frozen=True)

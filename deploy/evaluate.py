@@ -204,7 +204,7 @@ def build_context(checkpoint: str, env: str, piles: int, feasibility: str, max_s
     full_check = TFM(cfg.robot, cfg.tfm).check if feasibility == "kinematic" else None
     return {"mdp": PileMDP(cfg), "checker": make_checker(cfg), "full_check": full_check,
             "act": checkpoint_policy(checkpoint, deterministic=not sample), "max_steps": max_steps,
-            "sample": sample}
+            "sample": sample, "checkpoint": checkpoint, "regime": regime}
 
 
 def run_episode(ctx: dict, seed: int, i: int) -> dict:

@@ -1,19 +1,32 @@
 """Export one deterministic episode as the plan a real robot would follow (`python -m deploy.export`).
 
     python -m deploy.export --checkpoint runs/E3_tfm_600_s0/checkpoint.pt --env E3 --piles 600 --seed 0 \\
-        --out plan.json [--episode 0] [--png coxa.png] [--feasibility tfm] [--max-steps 300]
+        --out plan.json [--episode 0] [--png coxa.png] [--feasibility tfm] [--max-steps 300] [--regime dynamic]
 
 The episode is episode --episode (default 0) of evaluation seed --seed in deploy.evaluate (same reset seed,
-deterministic actions, same checker). The plan (schema "hexapod-plan", version 1; SI units: m, rad, s) holds the
-robot geometry, the start pose, the target area, success, and one entry per *accepted* transition (rejected
-proposals leave the robot where it is and are not part of the plan): the stance tripod that carries the body,
-the swing legs that move, and at the end of the transition the CoM (world), the attitude (roll, pitch, yaw;
-body→world R = Rz(yaw) Ry(pitch) Rx(roll)), all six footholds (world) and the joint angles of every leg
-(coxa, femur, tibia) from IK (common.robot.Hexapod.joint_angles); swing legs are at their new footholds. Joint
-angles a leg cannot reach are null (this can only happen in the start pose, for the legs that are not in stance).
+deterministic actions, same checker). The plan is schema "hexapod-plan" version 2 (common.plan documents every
+field; SI units: m, rad, s, kg, N). It holds the robot (geometry, mass, friction μ, inertia, the whole
+RobotConfig), the start pose, the target area, success, and one entry per *accepted* transition (rejected
+proposals leave the robot where it is and are not part of the plan).
+
+Version 1's fields are unchanged: per step the stance tripod that carries the body, the swing legs that move, and
+at the end of the transition the CoM (world), the attitude (roll, pitch, yaw; body→world R = Rz(yaw) Ry(pitch)
+Rx(roll)), all six footholds (world) and the joint angles of every leg (coxa, femur, tibia) from IK
+(common.robot.Hexapod.joint_angles); swing legs are at their new footholds. Joint angles a leg cannot reach are
+null (this can only happen in the start pose, for the legs that are not in stance).
+
+Version 2 adds per step a "motion": the motion during the transition at the TFM's N + 1 nodes (CoM, velocity,
+attitude, Euler rates, body angular velocity, the stance forces on each interval, joint angles) and the swing
+feet at 4 N + 1 samples by common.plan's lift rule. With --feasibility tfm it is the witness the TFM accepted the
+transition with (the transition decided again in process: a certificate's closed-form point or the NLP's
+solution; "checked": true). With --feasibility kinematic no dynamics were asked: the motion is the certificate's
+untested sine candidate ("checked": false, least-norm forces that may pull or slip) and "tfm_feasible" says
+whether the full TFM accepts the transition. A top-level "motion_check" is common.plan.check_plan's report: an
+independent numpy re-derivation of the dynamics, forces, stance boxes and FK. A plan that fails it is not
+written (exit 1, the failures on stderr).
 
 --png draws the paper's Fig. 6: the six coxa angles (deg) along the plan with the ±45° limits. The last stdout
-line is a JSON summary, including the plan's largest forward-kinematics error (`check_plan`).
+line is a JSON summary, including the plan's largest forward-kinematics error and the motion check's summary.
 """
 
 from __future__ import annotations
@@ -23,6 +36,7 @@ from common.threads import one_thread
 one_thread()
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -33,10 +47,9 @@ import numpy as np
 
 from actors.episode import StepRecord
 from actors.mdp import PileMDP, State
-from common.robot import TRIPODS, Hexapod, euler_to_matrix
-
-SCHEMA = "hexapod-plan"
-SCHEMA_VERSION = 1
+from common.config import REGIMES
+from common.plan import SCHEMA, SCHEMA_VERSION, build_motion, check_plan, fk_error, load_plan  # noqa: F401
+from common.robot import TRIPODS, Hexapod
 
 
 def _nan_to_none(a: np.ndarray) -> list:
@@ -72,13 +85,64 @@ def robot_summary(robot: Hexapod) -> dict:
         "knee_configs": [list(k) for k in c.knee_configs],
         "mass": c.mass,
         "step_duration": c.step_duration,
+        "friction": c.friction,
+        "inertia": list(c.inertia),
+        "gravity": c.gravity,
+        "config": dataclasses.asdict(c),
     }
 
 
-def build_plan(mdp: PileMDP, records: Sequence[StepRecord], source: dict | None = None) -> dict:
-    """The plan of a recorded episode (module docstring)."""
+def _tfm_for(mdp: PileMDP, tfm=None):
+    """`tfm` if given (its robot must be the MDP's), else a new TFM(mdp.cfg.robot, mdp.cfg.tfm)."""
+    from feasibility_workers.tfm import TFM
+
+    if tfm is None:
+        return TFM(mdp.cfg.robot, mdp.cfg.tfm)
+    if tfm.robot.cfg != mdp.cfg.robot:
+        raise ValueError("the TFM given to build_plan has another robot than the MDP")
+    return tfm
+
+
+def step_motion(tfm, robot: Hexapod, record: StepRecord, piles: np.ndarray, kinematic: bool) -> dict:
+    """The schema-2 motion of one accepted transition (module docstring of common.plan): the TFM's witness, decided
+    again in process (`TFM.check(request, with_trajectory=True)`), or for a kinematic-only plan the certificate's
+    untested sine candidate with the full TFM's verdict beside it."""
+    from feasibility_workers.certificate import Certifier
+
+    req, before, after = record.proposal.request, record.state, record.step.state
+    if kinematic:
+        certifier = tfm.certifier or Certifier(tfm)
+        z = certifier.candidate(req, robot.cfg.friction, "sine")
+        if not np.all(np.isfinite(z)):
+            raise ValueError(f"MDP step {after.step}: collinear stance feet, no least-norm forces for the motion")
+        xs, us = tfm.unpack(z, req)
+        c = robot.cfg
+        trajectory = {"t": np.linspace(0.0, req.duration, len(xs)), "x": xs, "f": us * c.mass * c.gravity}
+        head = {"stage": "unchecked", "profile": "sine, least-norm forces", "checked": False,
+                "tfm_feasible": bool(tfm.check(req).feasible)}
+    else:
+        result = tfm.check(req, with_trajectory=True)
+        if not result.feasible or result.trajectory is None:
+            raise ValueError(f"MDP step {after.step}: the TFM that accepted this transition now rejects it "
+                             f"({result.reason.value}: {result.message}); the plan would have no witness")
+        stage = result.stage.value
+        profile = tfm.witness(req).profile if stage == "certificate" else stage
+        trajectory = result.trajectory
+        head = {"stage": stage, "profile": profile, "checked": True, "tfm_feasible": None}
+    swing = before.swing_legs
+    return {**head, **build_motion(robot, trajectory["t"], trajectory["x"], trajectory["f"], before.stance_legs,
+                                   before.feet[before.stance_legs], swing, before.feet[swing], after.feet[swing],
+                                   piles)}
+
+
+def build_plan(mdp: PileMDP, records: Sequence[StepRecord], source: dict | None = None, tfm=None) -> dict:
+    """The plan (schema 2, common.plan) of a recorded episode, with its `check_plan` report as "motion_check".
+    tfm: a prebuilt TFM of the MDP's robot and TFM config (one is built otherwise, 0.1–0.6 s). Raises ValueError
+    if a transition of a TFM plan is no longer accepted."""
     robot, first = mdp.robot, records[0].state
     ep = first.episode
+    tfm = _tfm_for(mdp, tfm)
+    kinematic = mdp.cfg.feasibility == "kinematic"
     steps = []
     for r in records:
         if not r.step.accepted:
@@ -93,14 +157,16 @@ def build_plan(mdp: PileMDP, records: Sequence[StepRecord], source: dict | None 
             "swing_piles": [int(k) for k in r.proposal.swing_piles],
             "duration": float(r.proposal.request.duration),
             **_pose(robot, s),
+            "motion": step_motion(tfm, robot, r, ep.terrain.piles, kinematic),
         })  # fmt: skip
-    return {
+    plan = {
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
-        "units": {"length": "m", "angle": "rad", "time": "s"},
+        "units": {"length": "m", "angle": "rad", "time": "s", "mass": "kg", "force": "N"},
         "source": source or {},
         "robot": robot_summary(robot),
-        "field": {"kind": ep.terrain.kind, "piles": int(ep.terrain.n), "bounds": list(map(float, ep.terrain.bounds))},
+        "field": {"kind": ep.terrain.kind, "piles": int(ep.terrain.n), "bounds": list(map(float, ep.terrain.bounds)),
+                  "pile_positions": ep.terrain.piles.tolist()},
         "start": {"stance_legs": _legs(first.stance_legs), **_pose(robot, first)},
         "target": {"xy": ep.target.tolist(), "radius": mdp.cfg.target_radius},
         "start_target_distance": ep.start_target_dist,
@@ -108,42 +174,37 @@ def build_plan(mdp: PileMDP, records: Sequence[StepRecord], source: dict | None 
         "mdp_steps": len(records),
         "steps": steps,
     }
-
-
-def check_plan(plan: dict, robot: Hexapod | None = None) -> float:
-    """Largest distance (m) between a foothold of the plan and the foot its joint angles put there by FK.
-    Null angles are skipped in the start pose and count as infinite error in a step."""
-    robot = robot or Hexapod()
-    worst = 0.0
-    for pose, strict in [(plan["start"], False)] + [(s, True) for s in plan["steps"]]:
-        r_wb = euler_to_matrix(pose["euler"])
-        for leg, (q, foot) in enumerate(zip(pose["joint_angles"], pose["feet"])):
-            if any(v is None for v in q):
-                worst = math.inf if strict else worst
-                continue
-            world = np.asarray(pose["com"]) + r_wb @ robot.fk(leg, q)
-            worst = max(worst, float(np.linalg.norm(world - np.asarray(foot))))
-    return worst
+    plan["motion_check"] = check_plan(plan, robot)
+    return plan
 
 
 def export_plan(checkpoint: str, env: str = "E3", piles: int = 600, seed: int = 0, feasibility: str = "tfm",
-                episode: int = 0, max_steps: int = 300) -> dict:
+                episode: int = 0, max_steps: int = 300, regime: str = "default") -> dict:
     """Run episode `episode` of evaluation seed `seed` (deploy.evaluate) and return its plan."""
     import torch
 
-    from actors.episode import record_episode
-    from deploy.evaluate import build_context, episode_seed, validate
+    from deploy.evaluate import build_context, validate
 
     torch.set_num_threads(1)
     checkpoint, _ = validate(checkpoint, env, piles, 1, feasibility, 1, max_steps)
-    ctx = build_context(checkpoint, env, piles, feasibility, max_steps)
+    ctx = build_context(checkpoint, env, piles, feasibility, max_steps, regime=regime)
+    return plan_episode(ctx, seed, episode)
+
+
+def plan_episode(ctx: dict, seed: int, episode: int) -> dict:
+    """The plan of episode `episode` of evaluation seed `seed`, run in an evaluation context
+    (`deploy.evaluate.build_context`): the same reset seed, policy and checker as `deploy.evaluate`."""
+    from actors.episode import record_episode
+    from deploy.evaluate import episode_seed
+
     reset_seed = episode_seed(seed, episode)
-    mdp = ctx["mdp"]
-    records = record_episode(mdp, mdp.reset(reset_seed), ctx["act"], ctx["checker"], max_steps)
-    source = {"checkpoint": os.path.abspath(checkpoint), "env": env, "piles": piles, "seed": seed,
-              "episode": episode, "reset_seed": reset_seed, "feasibility": feasibility, "max_steps": max_steps,
-              "deterministic": True}
-    return build_plan(mdp, records, source)
+    mdp, cfg = ctx["mdp"], ctx["mdp"].cfg
+    records = record_episode(mdp, mdp.reset(reset_seed), ctx["act"], ctx["checker"], ctx["max_steps"])
+    source = {"checkpoint": os.path.abspath(ctx["checkpoint"]), "env": cfg.kind, "piles": cfg.n_piles,
+              "seed": seed, "episode": episode, "reset_seed": reset_seed, "feasibility": cfg.feasibility,
+              "max_steps": ctx["max_steps"], "regime": ctx["regime"], "deterministic": not ctx["sample"]}
+    tfm = getattr(ctx["full_check"] or ctx["checker"], "__self__", None)  # the context's TFM, if it has one
+    return build_plan(mdp, records, source, tfm)
 
 
 def plot_coxa(plan: dict, out: str) -> None:
@@ -188,27 +249,45 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--feasibility", default="tfm", choices=("tfm", "kinematic"),
                     help="how the plan's transitions are decided (default %(default)s)")
     ap.add_argument("--max-steps", type=int, default=300, help="episode cap (the paper's 300)")
+    ap.add_argument("--regime", default="default", choices=sorted(REGIMES),
+                    help="the robot's regime (common.config.REGIMES; default %(default)s)")
     ap.add_argument("--out", default="plan.json", help="plan JSON: footholds, CoM, attitude, joint angles")
     ap.add_argument("--png", default=None, help="also draw the coxa angles (Fig. 6) to this PNG")
     a = ap.parse_args(argv)
     if a.episode < 0:
         ap.error("--episode must be at least 0")
     try:
-        plan = export_plan(a.checkpoint, a.env, a.piles, a.seed, a.feasibility, a.episode, a.max_steps)
+        plan = export_plan(a.checkpoint, a.env, a.piles, a.seed, a.feasibility, a.episode, a.max_steps, a.regime)
     except (ValueError, FileNotFoundError) as exc:
         print(f"deploy.export: error: {exc}", file=sys.stderr)
         return 2
+    # check what is written, as a reader will see it, and write that report
+    try:
+        report = check_plan(load_plan(json.loads(json.dumps(plan, allow_nan=False))))
+    except ValueError as exc:  # not strict JSON or not a well-formed plan: a bug of the export, not written either
+        print(f"deploy.export: error: the plan is malformed, not written: {exc}", file=sys.stderr)
+        return 1
+    plan["motion_check"] = report
+    text = json.dumps(plan, indent=1, allow_nan=False)
+    if not report["ok"]:
+        print(f"deploy.export: error: the plan fails its check ({report['n_failures']} failures), not written:",
+              file=sys.stderr)
+        for why in report["failures"]:
+            print(f"  {why}", file=sys.stderr)
+        return 1
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     with open(a.out, "w") as f:
-        json.dump(plan, f, indent=1, allow_nan=False)
+        f.write(text)
     if a.png:
         plot_coxa(plan, a.png)
     coxa = [abs(q[0]) for s in plan["steps"] for q in s["joint_angles"] if q[0] is not None]
-    err = check_plan(plan)
+    keys = ("ok", "checked_steps", "unchecked_steps", "max_residual", "max_friction_ratio", "max_coulomb_ratio",
+            "min_normal_force_n", "max_box", "unchecked_max_residual", "unchecked_max_friction_ratio")
     print(json.dumps({"out": a.out, "png": a.png, "success": plan["success"], "mdp_steps": plan["mdp_steps"],
                       "accepted_steps": len(plan["steps"]),
-                      "max_fk_error_m": err if math.isfinite(err) else None,  # None: a step has unreachable legs
-                      "max_abs_coxa_deg": math.degrees(max(coxa)) if coxa else None}))
+                      "max_fk_error_m": report["max_fk_error_m"],  # None: a step has unreachable legs
+                      "max_abs_coxa_deg": math.degrees(max(coxa)) if coxa else None,
+                      "motion_check": {k: report[k] for k in keys}}))
     return 0
 
 

@@ -166,6 +166,20 @@ class Certifier:
         slack = [ubg[hi] - g[_idx(hi)], g[_idx(lo)] - lbg[lo], z[_idx(np.isfinite(lbz))] - lbz[np.isfinite(lbz)]]
         return ca.Function("certificate", [p, d, s], [z, ca.mmax(ca.vertcat(*over)), ca.mmin(ca.vertcat(*slack))])
 
+    def candidate(self, request, mu: float, profile: str = "sine") -> np.ndarray:
+        """The candidate point of one profile (`profiles`) for a request, untested and without the LP: the straight
+        line with that profile and the least-norm forces, as a decision vector in the NLP's layout
+        (`TFM.unpack` splits it). It may leave the friction pyramids, pull on the ground or, for a request that
+        only passed the kinematic check, violate any inequality row; the dynamics rows hold to round-off (not
+        finite for collinear stance feet). For plans that need a motion without a verdict (deploy.export)."""
+        if profile not in self.profiles:
+            raise ValueError(f"profile must be one of {sorted(self.profiles)}, got {profile!r}")
+        self._p[:] = self.tfm.parameters(request, mu)
+        self._d[:] = self.profiles[profile]
+        self._s[0] = hop_depth(request, mu, self.n, self.tfm.robot.cfg.gravity) if profile == "hop" else 0.0
+        self._eval()
+        return self._z.copy()
+
     # ----- the test -----------------------------------------------------------------------------------------
     def witness(self, request, mu: float) -> Witness | None:
         """The first candidate that satisfies every NLP row within check_tol, or None."""
