@@ -606,16 +606,20 @@ def parse_overrides(items) -> dict[str, dict]:
                    "has no such field" if attr not in fields else "is not a scalar")
             raise SystemExit(f"--set {item!r}: {cls.__name__}.{attr} {why}")
         try:
-            if isinstance(default, bool):
-                typed = value.lower() in ("1", "true", "yes")
-            elif isinstance(default, tuple):
-                typed = tuple(type(default[0])(x) for x in value.split(","))
-            else:
-                typed = type(default)(value)
+            out[section][name] = typed_like(default, value)
         except ValueError:
             raise SystemExit(f"--set {item!r}: {value!r} is not a {type(default).__name__}") from None
-        out[section][name] = typed
     return out
+
+
+def typed_like(default, value: str):
+    """A --set VALUE string typed like a field's default: bools from 1/true/yes, tuples from comma-separated
+    items of the default's element type; ValueError if it does not parse."""
+    if isinstance(default, bool):
+        return value.lower() in ("1", "true", "yes")
+    if isinstance(default, tuple):
+        return tuple(type(default[0])(x) for x in value.split(","))
+    return type(default)(value)
 
 
 def with_switches(cfg: "EnvConfig", switches: dict) -> "EnvConfig":

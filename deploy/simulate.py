@@ -43,7 +43,7 @@ import time
 
 import numpy as np
 
-from common.config import REGIMES
+from common.config import REGIMES, typed_like
 from deploy.progress import fmt_eta
 
 FEASIBILITY = ("tfm", "kinematic")
@@ -69,14 +69,9 @@ def parse_settings(items) -> dict[str, dict]:
             raise ValueError(f"--set {item!r}: {classes[section].__name__} has no field {name!r}")
         default = getattr(classes[section](), name)
         try:
-            if isinstance(default, bool):
-                typed = value.lower() in ("1", "true", "yes")
-            elif isinstance(default, tuple):
-                typed = tuple(float(x) for x in value.split(","))
-                if len(typed) != len(default):
-                    raise ValueError
-            else:
-                typed = type(default)(value)
+            typed = typed_like(default, value)
+            if isinstance(default, tuple) and len(typed) != len(default):
+                raise ValueError
         except ValueError:
             raise ValueError(f"--set {item!r}: {value!r} is not a {type(default).__name__}") from None
         out[section][name] = typed
