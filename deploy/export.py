@@ -48,7 +48,7 @@ import numpy as np
 from actors.episode import StepRecord
 from actors.mdp import PileMDP, State
 from common.config import REGIMES
-from common.plan import SCHEMA, SCHEMA_VERSION, build_motion, check_plan, fk_error, load_plan  # noqa: F401
+from common.plan import SCHEMA, SCHEMA_VERSION, build_motion, check_plan, load_plan
 from common.robot import TRIPODS, Hexapod
 
 
