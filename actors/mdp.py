@@ -17,7 +17,7 @@ import numpy as np
 
 from actors.reach import ReachSearch
 from common.config import EnvConfig
-from common.observation import HEIGHT_SCALE, KNN, REJECTIONS_CAP, REJECTIONS_SCALE
+from common.observation import HEIGHT_SCALE, KNN, POSITION_SCALE, REJECTIONS_CAP, REJECTIONS_SCALE
 from common.robot import TRIPODS, Hexapod, euler_to_matrix, plane_attitude
 from common.rollout import BOUNDARY
 from common.terrain import Terrain, make_terrain
@@ -157,6 +157,22 @@ class PileMDP:
         episode = self._episode(terrain, int(rng.integers(1, 2**62)), target, com[:2].copy())
         return State(episode, com, euler, feet, tripod=0)
 
+    def start_state(self, terrain: Terrain, start, target, field_id: int | None = None) -> State | None:
+        """The first state of an episode on a given field (a planner's request): the reset's stance at `start`
+        (xy), heading for `target` (xy); None if that stance is not kinematic or (with reach_projection) no
+        first step is possible. field_id: the policy's id of the field (default terrain.seed)."""
+        if terrain.n > self.cfg.max_piles:
+            raise ValueError(f"field has {terrain.n} piles but max_piles is {self.cfg.max_piles}")
+        try:
+            pose = self._initial_pose(terrain, np.asarray(start, dtype=float)[:2])
+        except np.linalg.LinAlgError:  # far from the piles, or on a line of them: legs share piles, no plane
+            pose = None
+        if pose is None or (self.cfg.reach_projection and not self._can_step(terrain, pose)):
+            return None
+        com, euler, feet = pose
+        fid = int(terrain.seed if field_id is None else field_id) % (2**62) or 1
+        return State(self._episode(terrain, fid, target, com[:2].copy()), com, euler, feet, tripod=0)
+
     def _initial_pose(self, terrain: Terrain, start: np.ndarray):
         """Stance feet on the rank-0 candidates (`candidates`); attitude parallel to their plane; None if invalid."""
         robot, legs = self.robot, TRIPODS[0]
@@ -191,7 +207,7 @@ class PileMDP:
 
     def _episode(self, terrain: Terrain, field_id: int, target, start) -> Episode:
         c = self.cfg
-        half = 0.5 * (terrain.bounds[1] - terrain.bounds[0])
+        half = POSITION_SCALE
         centre = np.array([0.5 * (terrain.bounds[0] + terrain.bounds[1]), 0.5 * (terrain.bounds[2] + terrain.bounds[3])])
         piles = np.zeros((c.max_piles, 3), dtype=np.float32)
         piles[: terrain.n, :2] = (terrain.piles[:, :2] - centre) / half
@@ -396,7 +412,7 @@ class PileMDP:
         ep, robot, c = state.episode, self.robot, self.cfg
         terrain = ep.terrain
         x0, x1, y0, y1 = terrain.bounds
-        half = 0.5 * (x1 - x0)
+        half = POSITION_SCALE
         centre = np.array([0.5 * (x0 + x1), 0.5 * (y0 + y1)])
         swing = state.swing_legs
         local_idx = self.candidates(terrain, swing, state.com, state.euler, c.n_local)

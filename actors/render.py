@@ -58,16 +58,22 @@ def plot_episode(mdp: PileMDP, records: list[StepRecord], out: str, title: str =
             label = None if r.step.reason in shown else f"rejected: {r.step.reason}"
             shown.add(r.step.reason)
             ax.plot(*r.proposal.com[:2], "x", ms=4, color=colour, alpha=0.6, zorder=2, label=label)
+    field_axes(ax, ep.terrain.bounds)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def field_axes(ax, bounds) -> None:
+    """A top view's limits (the field's bounds and 2 cm), equal aspect, metre labels, the legend."""
+    x0, x1, y0, y1 = bounds
     ax.set_xlim(x0 - 0.02, x1 + 0.02)
     ax.set_ylim(y0 - 0.02, y1 + 0.02)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.legend(loc="upper left", fontsize=7, framealpha=0.8)
-    ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
 
 
 def summary(records: list[StepRecord]) -> dict:

@@ -1,7 +1,8 @@
 """Layout of the policy's observation (eq. 1), shared by the environment that writes it and the policy that reads it.
 
-Pile coordinates are normalised by the field: x, y relative to the field centre divided by half the field side,
-z divided by HEIGHT_SCALE. Every observation is fixed-size: piles are padded to `max_piles` with a mask.
+Pile coordinates are normalised by the field: x, y relative to the field centre divided by POSITION_SCALE (half
+the side of the 1.2 m training fields, for every field: a field of another size or read from a file keeps the
+geometry the policy learned), z divided by HEIGHT_SCALE. Every observation is fixed-size: piles are padded to `max_piles` with a mask.
 
 Keys and shapes (P = max_piles, L = n_local, batch dims in front):
 - "piles"      (P, 3) float32  normalised pile tops; padding rows are zero.
@@ -24,18 +25,20 @@ from __future__ import annotations
 
 HEIGHT_SCALE = 0.1
 """Metres per unit of normalised height."""
+POSITION_SCALE = 0.6
+"""Metres per unit of normalised x, y (and of the to_target and edge_dist entries)."""
 KNN = 5
 """Neighbourhood size of the pile graph (§3.4: the 5 closest points)."""
 
 PROPRIO_LAYOUT: tuple[tuple[str, int], ...] = (
     ("com", 3),  # CoM, normalised like the piles
     ("euler", 3),  # roll, pitch, yaw (rad)
-    ("to_target", 2),  # (p_target - r_B)_xy / (field side / 2)
+    ("to_target", 2),  # (p_target - r_B)_xy / POSITION_SCALE
     ("target_dist", 1),  # |p_target - r_B|_xy / |p_init - p_target|_xy
     ("stance_rel", 9),  # stance footholds - CoM, world frame, / 0.3 m
     ("stance_box", 9),  # stance feet in their box coordinates at the current pose (inside iff all |.| ≤ 1)
     ("tripod", 1),  # c of §3.2 (0: legs 1, 3, 5 in stance)
-    ("edge_dist", 4),  # CoM distance to the x_min, x_max, y_min, y_max field edges / (field side / 2)
+    ("edge_dist", 4),  # CoM distance to the x_min, x_max, y_min, y_max field edges / POSITION_SCALE
     ("time", 1),  # step / max_steps
     ("rejections", 1),  # steps since the body last moved (rejected, or stalled: EnvConfig.count_stalls) / REJECTIONS_SCALE, at most REJECTIONS_CAP
 )

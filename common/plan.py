@@ -208,7 +208,9 @@ def plan_swing(robot: Hexapod, swing_legs, p0, p1, piles, t_nodes, com, euler,
     com_s, euler_s = body_pose_at(t_nodes, com, euler, t)
     inner = _inner_robot(robot.cfg)
     feet, apexes, used, bulges, rises, all_ok = [], [], [], [], [], True
+    all_piles = None if piles is None else np.asarray(piles, float).reshape(-1, 3)
     for leg, a, b in zip(swing_legs, np.asarray(p0, float), np.asarray(p1, float)):
+        piles = piles_near(all_piles, a, b)
         d = b[:2] - a[:2]
         side = np.array([-d[1], d[0]]) / max(float(np.linalg.norm(d)), 1e-9)
         best, fallback = None, None  # fallback: reachable at full range, least deep into a pile
@@ -238,6 +240,17 @@ def plan_swing(robot: Hexapod, swing_legs, p0, p1, piles, t_nodes, com, euler,
     return {"swing_t": t, "swing_feet": np.stack(feet, axis=1), "swing_apex_z": np.array(apexes),
             "swing_clearance": np.array(used), "swing_bulge": np.array(bulges), "swing_rise": np.array(rises),
             "swing_ok": all_ok}
+
+
+def piles_near(piles, p0, p1):
+    """The piles (n, 3) any track of the lift rule from p0 to p1 can pass within CORRIDOR or CONTACT of (the
+    bounding box of the segment grown by the widest detour and those distances): the rest cannot change an
+    apex or a deficit, and a field of thousands of piles would otherwise cost every sample of every swing."""
+    if piles is None or not len(piles):
+        return piles
+    grow = max(abs(o) for o in DETOURS) + max(CORRIDOR, CONTACT) + 0.005
+    lo, hi = np.minimum(p0[:2], p1[:2]) - grow, np.maximum(p0[:2], p1[:2]) + grow
+    return piles[np.all((piles[:, :2] >= lo) & (piles[:, :2] <= hi), axis=1)]
 
 
 JOINT_MARGIN = math.radians(3.0)

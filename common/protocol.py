@@ -15,6 +15,9 @@ Keys live under a run prefix, `hexapod/<run>/...`, so two runs sharing one route
                                           the launcher's restart counts)
     hexapod/<run>/status/<role>/<id>      any role, put of `Status` on state changes
     hexapod/<run>/control/workers         operator → launcher, put of `Scale` (deploy.scale): pool size
+    hexapod/<run>/planner/<pid>           queryable of one planner (deploy.planner); a get carries a
+                                          `PlanRequest`, the reply is a `PlanReply` or an `ErrorReply`
+    hexapod/<run>/alive/planner/<pid>     liveliness token of that planner
 
 A message on the wire is a msgpack map `{"type": <TYPE>, "v": SCHEMA_VERSION, <fields>...}` (see
 `common.codec`). `decode` checks the size cap of the expected types (`MAX_BYTES`) before unpacking, then that
@@ -35,13 +38,14 @@ from common.transition import ARRAY_SHAPES, FeasibilityResult, Reason, Stage, Tr
 
 __all__ = [
     "SCHEMA_VERSION", "ProtocolError", "keys", "FeasibilityRequest", "FeasibilityBatch", "FeasibilityReply", "ErrorReply", "Weights",
-    "RolloutBatch", "Metrics", "Status", "Scale", "encode", "decode", "MESSAGE_TYPES",
+    "RolloutBatch", "Metrics", "Status", "Scale", "PlanRequest", "PlanReply", "PLAN_STATUSES", "encode", "decode",
+    "MESSAGE_TYPES",
 ]
 
 SCHEMA_VERSION = 4
 """Bumped whenever a message's fields or the values they may hold change; peers with another version are
 rejected, not misread. 3: `Weights.learner` (the learner's incarnation). 4: a reply's stage may be
-"refutation"."""
+"refutation". (New message types, such as the planner's, leave the others as they were.)"""
 
 ROOT = "hexapod"
 
@@ -107,6 +111,16 @@ class keys:
     @staticmethod
     def status(run: str, role: str = "*", id: str = "*") -> str:
         return f"{keys.prefix(run)}/status/{_name_or_glob('role', role)}/{_name_or_glob('id', id)}"
+
+    @staticmethod
+    def planner(run: str, pid: str) -> str:
+        """Queryable key of planner `pid`."""
+        return f"{keys.prefix(run)}/planner/{_name('planner id', pid)}"
+
+    @staticmethod
+    def planner_liveliness(run: str, pid: str = "*") -> str:
+        """Liveliness token key of planner `pid`; the default "*" matches every planner of the run."""
+        return f"{keys.prefix(run)}/alive/planner/{_name_or_glob('planner id', pid)}"
 
     @staticmethod
     def control_workers(run: str) -> str:
@@ -329,6 +343,75 @@ class ErrorReply:
     worker_id: str = wire(_str)
 
 
+PLAN_INVALID = ("invalid_field", "invalid_start", "invalid_target")
+"""The statuses of input that cannot be planned on: their replies carry no plan."""
+PLAN_STATUSES = ("ok", "partial", "no_solution", *PLAN_INVALID, "timeout")
+"""A plan's status (deploy.planning documents each)."""
+MAX_PLAN_BUDGET_S = 600.0
+"""Longest planning budget a request may ask for."""
+MAX_FIELD_PILES = 3000
+"""Most piles a `PlanRequest` may carry (common.field.MAX_PILES)."""
+
+
+def _budget(x):
+    _float(x)
+    0 < x <= MAX_PLAN_BUDGET_S or _fail(f"expected a budget in (0, {MAX_PLAN_BUDGET_S:g}] s, got {x}")
+
+
+def _piles(x):
+    _array((None, 3), "iuf")(x)
+    len(x) <= MAX_FIELD_PILES or _fail(f"at most {MAX_FIELD_PILES} piles, got {len(x)}")
+
+
+@dataclass
+class PlanRequest:
+    """Client → planner (payload of a `get` on `keys.planner`): plan on this field from start to target.
+
+    Only the shape is checked here; whether the field, start and target make sense is the planner's verdict
+    (a `PlanReply` with status invalid_field / invalid_start / invalid_target and the reason)."""
+
+    TYPE = "plan_req"
+
+    request_id: int | str = wire(_rid)
+    piles: np.ndarray = wire(_piles)
+    """(n, 3) pile tops, metres, world frame (common.field)."""
+    bounds: list | None = wire(_opt(_list_of(_float, 4, 4)))
+    """[x_min, x_max, y_min, y_max] (m), or None: the piles' extent plus a margin (common.field)."""
+    start: list = wire(_list_of(_float, 2, 2))
+    """[x, y] (m): where the CoM starts."""
+    target: list = wire(_list_of(_float, 2, 3))
+    """[x, y] or [x, y, radius] (m): the target area (default radius EnvConfig.target_radius)."""
+    budget_s: float = wire(_budget)
+    """Seconds the planner may spend on it, from when it takes the request."""
+    search: bool = wire(_bool, default=True)
+    """Search (sampled rollouts) when the deterministic rollout fails."""
+    seed: int = wire(_nonneg_int, default=0)
+    """Seed of the search's samples."""
+
+
+def _check_plan_reply(m: "PlanReply"):
+    (m.plan is None) == (m.status in PLAN_INVALID) or _fail(
+        f"plan: a {m.status!r} reply {'has' if m.plan is None else 'must not have'} a plan")
+
+
+@dataclass
+class PlanReply:
+    """Planner → client (reply to a `PlanRequest`)."""
+
+    TYPE = "plan_rep"
+    CHECK = _check_plan_reply
+
+    request_id: int | str = wire(_rid)
+    status: str = wire(_one_of(set(PLAN_STATUSES)))
+    reason: str = wire(_str)
+    """Why this status, in words (for invalid_*: what is wrong with the input)."""
+    summary: dict = wire(_dict_of(_scalar))
+    """deploy.planning.summary_line: steps, planning_s, final_dist_mm, the policy chosen, ..."""
+    plan: str | None = wire(_opt(_str))
+    """The plan document (common.plan schema 2 plus status), as JSON text; None for invalid input."""
+    planner_id: str = wire(_str)
+
+
 @dataclass
 class Weights:
     """Learner → actors on `keys.weights` (and `keys.latest_weights`): a flat state dict."""
@@ -419,9 +502,13 @@ METRIC_NAMES: dict[str, tuple[frozenset, tuple[str, ...]]] = {
         "solve_p50", "solve_p95", "queue"}), ("refused_",)),
     "ledger": (frozenset({"incarnation", "frames_shipped", "env_steps"}), ()),
     "launcher": (frozenset({"given_up"}), ("restarts_",)),
+    "planner": (frozenset({
+        "served", "errors", "rejected_busy", "window", "window_served", "window_errors", "busy_fraction",
+        "solve_p50", "solve_p95", "queue"}), ("refused_", "status_")),
 }
 """The names of `Metrics.values` each role puts, with the prefixes of its families of names (refused_<family>:
-refused messages; dispatcher_<counter>: the actor's dispatcher totals; restarts_<role>: the launcher's). The
+refused messages; dispatcher_<counter>: the actor's dispatcher totals; restarts_<role>: the launcher's;
+status_<status>: a planner's replies by plan status; a planner's solve_p50 / solve_p95 are its request latencies). The
 learner, deploy.local and deploy.status read these names; `Metrics.of` refuses any other, so a name is typed
 here once and a producer cannot drift from its readers. (`Metrics(...)` itself stays unchecked: receivers treat
 every message as untrusted and ignore names they do not know.)"""
@@ -460,16 +547,18 @@ class Scale:
 
 MESSAGE_TYPES = {
     c.TYPE: c for c in (FeasibilityRequest, FeasibilityBatch, FeasibilityReply, ErrorReply, Weights, RolloutBatch,
-                        Metrics, Status, Scale)
+                        Metrics, Status, Scale, PlanRequest, PlanReply)
 }
 """Wire type name → message class."""
 
 _KiB, _MiB = 1 << 10, 1 << 20
 MAX_BYTES = {"feas_req": 16 * _KiB, "feas_batch": 64 * 16 * _KiB, "feas_rep": 16 * _KiB, "error": 16 * _KiB, "weights": 64 * _MiB,
-             "rollout": 32 * _MiB, "metrics": 64 * _KiB, "status": 64 * _KiB, "scale": 4 * _KiB}
+             "rollout": 32 * _MiB, "metrics": 64 * _KiB, "status": 64 * _KiB, "scale": 4 * _KiB,
+             "plan_req": 256 * _KiB, "plan_rep": 32 * _MiB}
 """Largest encoded size of each message type, checked before a payload is unpacked. Measured: a request or
 reply ~0.6 kB, the default policy's weights 0.77 MB, a 64-frame rollout segment of a 1200-pile field well under
-1 MB, metrics ~1 kB; the caps leave room for larger policies and segments."""
+1 MB, metrics ~1 kB, a plan request of 3,000 piles 73 kB, a plan reply ~20 kB per transition (a 300-step plan
+~6 MB); the caps leave room for larger policies and segments."""
 
 
 def _validate(cls, d: dict):

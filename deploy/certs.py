@@ -8,9 +8,10 @@ writes into `cluster/` (mode 0700):
     users.txt                 user:password per role, for `python -m deploy.router --users`
     <role>.password           each role's password alone (HEXAPOD_ZENOH_PASSWORD_FILE)
 
-Roles: learner, actor, worker, monitor (deploy.status, deploy.scale) and router. Passwords are random (32 hex
-digits). This is for test clusters: for a production cluster use your CA and a secret store; the files here are
-what `deploy.router` and the clients read either way. Needs the `openssl` command.
+Roles: learner, actor, worker, planner (deploy.planner), user (who asks the planners for plans), monitor
+(deploy.status, deploy.scale) and router. Passwords are random (32 hex digits). This is for test clusters: for
+a production cluster use your CA and a secret store; the files here are what `deploy.router` and the clients
+read either way. Needs the `openssl` command.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ import tempfile
 from pathlib import Path
 from common.cli import parser
 
-ROLES = ("learner", "actor", "worker", "monitor", "router")
+ROLES = ("learner", "actor", "worker", "planner", "user", "monitor", "router")
+"""The logins of a cluster: one per subject of deploy/zenoh_router_secure.json5 that logs in with a password."""
 ROUTER_CN = "hexapod router"
 """Common name of the routers' certificate: deploy/zenoh_router_secure.json5 lets a peer with it route."""
 

@@ -135,11 +135,13 @@ def step_motion(tfm, robot: Hexapod, record: StepRecord, piles: np.ndarray, kine
                                    piles)}
 
 
-def build_plan(mdp: PileMDP, records: Sequence[StepRecord], source: dict | None = None, tfm=None) -> dict:
+def build_plan(mdp: PileMDP, records: Sequence[StepRecord], source: dict | None = None, tfm=None,
+               first: State | None = None) -> dict:
     """The plan (schema 2, common.plan) of a recorded episode, with its `check_plan` report as "motion_check".
-    tfm: a prebuilt TFM of the MDP's robot and TFM config (one is built otherwise, 0.1–0.6 s). Raises ValueError
-    if a transition of a TFM plan is no longer accepted."""
-    robot, first = mdp.robot, records[0].state
+    tfm: a prebuilt TFM of the MDP's robot and TFM config (one is built otherwise, 0.1–0.6 s). first: the start
+    state (default the first record's; needed when `records` is empty). Raises ValueError if a transition of a
+    TFM plan is no longer accepted."""
+    robot, first = mdp.robot, (first if first is not None else records[0].state)
     ep = first.episode
     tfm = _tfm_for(mdp, tfm)
     kinematic = mdp.cfg.feasibility == "kinematic"
@@ -170,7 +172,7 @@ def build_plan(mdp: PileMDP, records: Sequence[StepRecord], source: dict | None 
         "start": {"stance_legs": _legs(first.stance_legs), **_pose(robot, first)},
         "target": {"xy": ep.target.tolist(), "radius": mdp.cfg.target_radius},
         "start_target_distance": ep.start_target_dist,
-        "success": bool(records[-1].step.success),
+        "success": bool(records and records[-1].step.success),
         "mdp_steps": len(records),
         "steps": steps,
     }

@@ -5,7 +5,9 @@ N actors and M feasibility workers as separate processes (none with --feasibilit
 check endpoint kinematics themselves; with tfm the actors also run the TFM's certificate and send the workers
 only what it cannot decide, unless --no-actor-certificate; --no-certificate solves every valid step), and prints
 one progress line per learner update (steps, env and training steps/s, success rate and reward over the last
-100 episodes, workers alive and busy, policy lag, ETA).
+100 episodes, workers alive and busy, policy lag, ETA). With --planners N it also starts N planner services
+(`deploy.planner` p0 … p<N-1>, the run's regime and the shipped policies), which answer plan requests on the
+run's bus while it trains (docs/cluster.md); they take no part in training.
 
 Default --total-steps is 200 000: a fifth of the paper's 1M, enough for the success rate to move on E1, and
 finite: about 20–30 minutes on a 2-core machine (bench.pipeline measured 140–190 trained steps/s with 2 workers
@@ -16,15 +18,16 @@ role, the steady-state window between the learner's first and last update: train
 fraction, CPU per role).
 
 Ctrl-C or SIGTERM: actors, then the learner (it finishes its update and writes a final checkpoint), then the
-workers are stopped; exit 0. A second Ctrl-C kills them at once.
+workers and planners are stopped; exit 0. A second Ctrl-C kills them at once.
 
-Supervision (`deploy.supervisor`): a worker, actor or learner that dies is reported with the end of its log and
-started again after a backoff (1 s, doubling per recent restart, at most 30 s); the learner restarts with
+Supervision (`deploy.supervisor`): a worker, planner, actor or learner that dies is reported with the end of its
+log and started again after a backoff (1 s, doubling per recent restart, at most 30 s); the learner restarts with
 --resume from its last checkpoint while actors and workers keep running and pick up its new weights. A slot
 that needs more than --restarts restarts in 10 minutes is given up and named; the run stops (exit 1) when the
-learner is given up, or when no actor or (tfm) no worker is left. Restarts are printed, counted in TensorBoard
-(supervision/restarts/<role>, via the launcher's Metrics on the bus) and in local_summary.json, which also holds
-the frames the actors shipped (their "ledger" Metrics) against the env steps trained.
+learner is given up, or when no actor or (tfm) no worker is left (planners given up stop nothing). Restarts are
+printed, counted in TensorBoard (supervision/restarts/<role>, via the launcher's Metrics on the bus) and in
+local_summary.json, which also holds the frames the actors shipped (their "ledger" Metrics) against the env
+steps trained.
 """
 
 from __future__ import annotations
@@ -48,8 +51,11 @@ from deploy.progress import fmt_eta
 from deploy.procs import Child, stop_in_order
 from deploy.supervisor import RestartPolicy, Supervisor
 
-STOP_TIMEOUT = {"actor": 20.0, "learner": 300.0, "worker": 20.0}
-"""Seconds each role gets to stop after SIGTERM (the learner may be inside an update) before SIGKILL."""
+STOP_TIMEOUT = {"actor": 20.0, "learner": 300.0, "worker": 20.0, "planner": 20.0}
+"""Seconds each role gets to stop after SIGTERM (the learner may be inside an update, a planner inside a
+request) before SIGKILL."""
+STOP_ORDER = (("actor",), ("learner",), ("worker", "planner"))
+"""Roles stopped together, group after group."""
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -58,6 +64,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = parser("python -m deploy.local", __doc__)
     p.add_argument("--actors", type=int, default=2, help="actor processes")
     p.add_argument("--workers", type=int, default=2, help="feasibility worker processes (tfm only)")
+    p.add_argument("--planners", type=int, default=0,
+                   help="planner services (deploy.planner p0, p1, ...) on the run's bus; default none")
     add_run_arguments(p, train=("total_steps", "env", "feasibility", "certificate", "regime", "logdir", "name", "resume", "seed",
                                 "frames_per_batch", "max_policy_lag", "plan_every", "checkpoint_every",
                                 "max_episode_steps"),
@@ -74,6 +82,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     a = p.parse_args(argv)
     if a.actors < 1:
         p.error("--actors must be at least 1")
+    if a.planners < 0:
+        p.error("--planners must be at least 0")
     rc = run_config(a).named()
     name = rc.train.name
     a.rc = dataclasses.replace(
@@ -95,7 +105,8 @@ def run_config_for(a: argparse.Namespace, endpoint: str) -> RunConfig:
 
 
 def make_children(a: argparse.Namespace, run_file: str) -> list[Child]:
-    """The learner and the actors and workers of `a`, each started with the run's RunConfig file and its id."""
+    """The learner and the actors, workers and planners of `a`, each started with the run's RunConfig file and
+    its id."""
     logs = os.path.join(a.run_dir, "logs")
     seed = a.rc.train.seed
     out = [Child("learner", "learner", ["learner.learner", "--run-config", run_file, "--threads", str(a.learner_threads)],
@@ -104,6 +115,9 @@ def make_children(a: argparse.Namespace, run_file: str) -> list[Child]:
         cmd = ["actors.actor", "--run-config", run_file, "--id", f"a{i}", "--seed", str(seed * 1000 + i)]
         out.append(Child(f"actor a{i}", "actor", cmd, os.path.join(logs, f"actor_a{i}.log")))
     out += [worker_child(a, run_file, i) for i in range(a.workers if a.rc.train.feasibility == "tfm" else 0)]
+    for i in range(a.planners):  # the run's regime (run.json) and the shipped policies
+        cmd = ["deploy.planner", "--run-config", run_file, "--id", f"p{i}"]
+        out.append(Child(f"planner p{i}", "planner", cmd, os.path.join(logs, f"planner_p{i}.log")))
     return out
 
 
@@ -242,7 +256,7 @@ def supervise(a, children: list[Child], mon: Monitor, sig: _Signals, window: dic
         _rescale(a, mon, children, sup)
         if not sup.pending("learner"):
             return 1, f"learner given up after {sup.restarts()[learner.name]} restarts", sup
-        for role in ("actor", "worker"):
+        for role in ("actor", "worker"):  # not "planner": the run goes on without its planners
             if any(c.role == role for c in children) and not sup.pending(role):
                 return 1, f"no {role} left", sup
     return 0, "interrupted", sup
@@ -337,7 +351,8 @@ def main(argv=None) -> int:
                   flush=True)
         print(f"[local] TensorBoard: tensorboard --logdir {a.rc.train.logdir}", flush=True)
         try:
-            for c in sorted(children, key=lambda c: c.role != "worker"):  # workers first: slowest to build
+            # workers first: slowest to build; planners last: training does not wait for them
+            for c in sorted(children, key=lambda c: (c.role != "worker", c.role == "planner")):
                 try:
                     c.start()
                     print(f"[local] started {c.name} (pid {c.pid})", flush=True)
@@ -352,8 +367,8 @@ def main(argv=None) -> int:
             mon.busy["counting"] = False
             end = {"t1": time.monotonic(), "cpu1": _cpu(children)}
             by_role = lambda r: [c for c in children if c.role == r]  # noqa: E731
-            stop_in_order([(by_role(r), STOP_TIMEOUT[r]) for r in ("actor", "learner", "worker")],
-                          force=lambda: sig.count > 1)
+            groups = [([c for r in g for c in by_role(r)], max(STOP_TIMEOUT[r] for r in g)) for g in STOP_ORDER]
+            stop_in_order(groups, force=lambda: sig.count > 1)
             mon.drain()
     summary = _summary(a, endpoint, children, mon, window, end, code, reason, time.monotonic() - t_start, sup)
     with open(os.path.join(run_dir, "local_summary.json"), "w") as f:
@@ -369,6 +384,7 @@ def _summary(a, endpoint, children, mon: Monitor, window, end, code, reason, wal
     restarts = sup.restarts()
     out = {"name": a.rc.train.name, "run": a.rc.bus.run, "endpoint": endpoint, "exit_code": code, "reason": reason, "wall_s": wall,
            "feasibility": a.rc.train.feasibility, "actors": a.actors, "workers": sum(c.role == "worker" for c in children),
+           "planners": sum(c.role == "planner" for c in children),
            "children": {c.name: {"role": c.role, "pid": c.pid, "pids": c.pids, "exit_code": c.returncode,
                                  "cpu_s": c.cpu_s, "restarts": restarts[c.name]} for c in children},
            "restarts": sup.restarts_by_role(), "given_up": sup.given_up(), "ledger": mon.ledger(),

@@ -28,7 +28,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 @dataclass
 class Child:
-    """One named component (role "learner", "actor" or "worker") of the run."""
+    """One named component (role "learner", "actor", "worker" or "planner") of the run."""
 
     name: str
     role: str

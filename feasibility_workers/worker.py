@@ -62,16 +62,30 @@ class Worker:
     """Serves `FeasibilityRequest`s on `keys.worker(run, wid)` with one TFM.
 
     bus: an open `Bus` (not closed by the worker). tfm: an object with `.check(TransitionRequest)`; default
-    `TFM()` built here once. queue_size: requests held (solving + waiting) before answering "busy" (an idle worker
+    `TFM()` built here once (a subclass with another ROLE gets none). queue_size: requests held (solving + waiting) before answering "busy" (an idle worker
     takes a batch of any size).
+
+    A subclass serves another request type the same way (queue, "busy" / "malformed" answers, metrics, leaving
+    without losing a request; deploy.planner's `PlannerServer`): it sets ROLE, REQUEST and overrides `keys`,
+    `read` and `solve`.
     """
+
+    ROLE = "worker"
+    """The role its metrics and status are put under."""
+    REQUEST = P.FeasibilityRequest
+    """The message type whose size cap bounds `_peek_request_id`."""
+
+    @staticmethod
+    def keys(run: str, wid: str) -> tuple[str, str]:
+        """(queryable key, liveliness token key)."""
+        return P.keys.worker(run, wid), P.keys.worker_liveliness(run, wid)
 
     def __init__(self, bus: Bus, run: str, wid: str, tfm=None, queue_size: int | None = None,
                  metrics_period: float | None = None, cfg: BusConfig | None = None):
         cfg = cfg or BusConfig()
         self.bus, self.run, self.wid = bus, run, str(wid)
-        self.key = P.keys.worker(run, self.wid)
-        if tfm is None:
+        self.key, self._token_key = self.keys(run, self.wid)
+        if tfm is None and self.ROLE == "worker":
             from feasibility_workers.tfm import TFM
 
             tfm = TFM()
@@ -89,7 +103,7 @@ class Worker:
         self.served = 0
         self.errors = 0
         self.rejected_busy = 0
-        self.refused = Refusals(f"worker {self.wid}")
+        self.refused = Refusals(f"{self.ROLE} {self.wid}")
         """Queries answered "malformed" at once on the Zenoh thread (not in `served`: they never queue)."""
         self._win = _Window()
         self._last_metrics = time.monotonic()
@@ -103,8 +117,8 @@ class Worker:
             msg = P.decode(payload, expect=(P.FeasibilityRequest, P.FeasibilityBatch))
             return (msg.items() if isinstance(msg, P.FeasibilityBatch) else [msg]), b""
         except P.ProtocolError as e:
-            self.refused.add("worker", e)
-            return None, self._error(_peek_request_id(payload), "malformed", str(e))
+            self.refused.add(self.ROLE, e)
+            return None, self._error(_peek_request_id(payload, self.REQUEST), "malformed", str(e))
 
     def solve(self, msg: P.FeasibilityRequest) -> tuple[bool, bytes]:
         """(True, FeasibilityReply bytes), or (False, ErrorReply bytes "internal") if the TFM raised."""
@@ -124,7 +138,7 @@ class Worker:
         try:
             msgs, err = self.read(query.payload.to_bytes() if query.payload is not None else b"")
         except Exception as e:  # nothing a peer sends may escape into Zenoh's thread
-            self.refused.add("worker", e)
+            self.refused.add(self.ROLE, e)
             msgs, err = None, self._error(None, "malformed", f"{type(e).__name__}: {e}")
         if msgs is None:
             self._answer(query, False, err, last=True)
@@ -158,7 +172,7 @@ class Worker:
         """Declare the queryable, then the liveliness token (so a visible worker can always be queried)."""
         self._accepting = True
         self._entities.append(self.bus.queryable(self.key, Callback(self._on_query)))
-        self._entities.append(self.bus.token(P.keys.worker_liveliness(self.run, self.wid)))
+        self._entities.append(self.bus.token(self._token_key))
         self._status("ready")
         return self
 
@@ -178,9 +192,9 @@ class Worker:
         for i, msg in enumerate(msgs):
             t0 = time.perf_counter()
             ok, body = self.solve(msg)
-            self._answer(query, ok, body, last=i == len(msgs) - 1)
-            with self._gate:
+            with self._gate:  # free the slot before the reply: a caller that asks again at once finds it free
                 self._held -= 1
+            self._answer(query, ok, body, last=i == len(msgs) - 1)
             dt = time.perf_counter() - t0
             self.served += 1
             self._win.served += 1
@@ -210,15 +224,15 @@ class Worker:
         values = self.metrics()
         self._win, self._last_metrics = _Window(), time.monotonic()
         try:
-            self.bus.put(P.keys.metrics(self.run, "worker", self.wid),
-                         P.encode(P.Metrics.of("worker", self.wid, values)), block=False)
+            self.bus.put(P.keys.metrics(self.run, self.ROLE, self.wid),
+                         P.encode(P.Metrics.of(self.ROLE, self.wid, values)), block=False)
         except Exception as e:  # metrics are best effort
             print(f"worker {self.wid}: metrics put failed: {e}", file=sys.stderr)
 
     def _status(self, state: str) -> None:
         try:
-            self.bus.put(P.keys.status(self.run, "worker", self.wid),
-                         P.encode(P.Status("worker", self.wid, time.time(), state, {"served": self.served})))
+            self.bus.put(P.keys.status(self.run, self.ROLE, self.wid),
+                         P.encode(P.Status(self.ROLE, self.wid, time.time(), state, {"served": self.served})))
         except Exception:
             pass
 
@@ -280,9 +294,9 @@ def _undeclare(entity) -> None:
         pass
 
 
-def _peek_request_id(payload: bytes):
+def _peek_request_id(payload: bytes, cls=P.FeasibilityRequest):
     """Best effort: the request id of a payload that failed validation, for the error reply (None if oversize)."""
-    if len(payload) > P.MAX_BYTES[P.FeasibilityRequest.TYPE]:
+    if len(payload) > P.MAX_BYTES[cls.TYPE]:
         return None
     try:
         d = unpackb(payload)

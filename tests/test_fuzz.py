@@ -3,6 +3,9 @@ queries, weights, latest-weights queries, rollouts, metrics, status). No process
 one reply, the run stops in order with exit 0, and the refusals are counted where a user looks (the learner's
 metrics and TensorBoard, bus/refused/<family>).
 
+The planner service's key (deploy.planner) is fuzzed on its own, in-process: garbage, requests over its size
+cap, wrong schemas and types, and well-typed requests that make no sense must each get one immediate answer.
+
 Well-formed messages that claim a role are believed (who may speak is access control, not parsing); what is sent
 here is what decoding and checking must refuse: bytes that are not msgpack, wrong types and versions, missing,
 extra and mistyped fields, 4-GB length claims, 100k-deep nesting, blobs over the size caps, and messages that
@@ -188,3 +191,128 @@ def _transition() -> dict:
     req = TransitionRequest(com, z, com, z, robot.box_center_world(TRIPODS[0], com, z),
                             robot.box_center_world(TRIPODS[1], com, z), 0, 0.5)
     return P.FeasibilityRequest.of(1, req).transition
+
+
+N_PLAN_MESSAGES = 2000
+"""Malformed variants of a plan request sent to an in-process planner, one get at a time."""
+PLAN_GET_TIMEOUT = 60.0
+"""Seconds a get to the planner may take: a valid-looking request's budget is 0.2 s, but the first one loads
+the flat-field policy (~5 s), which is not counted in the budget."""
+
+
+def _grid(n: int = 7, spacing: float = 0.05, z: float = 0.0) -> np.ndarray:
+    """An n × n grid of pile tops `spacing` apart (m), corner at the origin."""
+    g = np.arange(n) * spacing
+    return np.array([[x, y, z] for x in g for y in g])
+
+
+def _plan_wire(**over) -> dict:
+    """The wire dict of a well-typed plan request (numpy arrays as such), with `over` replacing fields. The
+    default request is valid on the wire but starts outside its field, so the planner's verdict is invalid_start
+    at once (no rollout), whatever a fuzz mutation leaves valid."""
+    d = {"type": P.PlanRequest.TYPE, "v": P.SCHEMA_VERSION, "request_id": 1, "piles": _grid(), "bounds": None,
+         "start": [5.0, 5.0], "target": [0.15, 0.15], "budget_s": 0.2, "search": True, "seed": 0}
+    return {**d, **over}
+
+
+def hostile_plans() -> dict[str, tuple[bytes, str]]:
+    """name → (payload, the verdict it must get): "malformed" (an ErrorReply) or a PlanReply's invalid_* status.
+    Wrong schema and types, over the caps, and well-typed requests that make no sense."""
+    raw = lambda **over: packb(_plan_wire(**over))  # noqa: E731
+    grid, nan = _grid(), float("nan")
+    return {
+        "not msgpack": (b"\xff\x00plan", "malformed"),
+        "oversize": (raw(piles=np.zeros((12_000, 3))), "malformed"),  # ~288 kB, over the 256 KiB cap
+        "2 MB blob": (b"\xc6" + (2 << 20).to_bytes(4, "big") + bytes(2 << 20), "malformed"),
+        "3001 piles": (raw(piles=np.random.default_rng(0).uniform(-50, 50, (3001, 3))), "malformed"),
+        "old schema": (packb({**_plan_wire(), "v": P.SCHEMA_VERSION - 1}), "malformed"),
+        "a feasibility request": (P.encode(P.FeasibilityRequest(1, _transition(), 0)), "malformed"),
+        "a plan reply": (P.encode(P.PlanReply(1, "invalid_field", "x", {}, None, "fz")), "malformed"),
+        "piles as lists": (raw(piles=grid.tolist()), "malformed"),
+        "piles (n, 2)": (raw(piles=grid[:, :2]), "malformed"),
+        "piles of bools": (raw(piles=np.ones((49, 3), bool)), "malformed"),
+        "start of three": (raw(start=[0.1, 0.1, 0.1]), "malformed"),
+        "target as text": (raw(target="over there"), "malformed"),
+        "negative budget": (raw(budget_s=-1.0), "malformed"),
+        "zero budget": (raw(budget_s=0.0), "malformed"),
+        "NaN budget": (raw(budget_s=nan), "malformed"),
+        "endless budget": (raw(budget_s=1e9), "malformed"),
+        "negative seed": (raw(seed=-1), "malformed"),
+        "search as 1": (raw(search=1), "malformed"),
+        "bool request id": (raw(request_id=True), "malformed"),
+        "NaN piles": (raw(piles=np.full((50, 3), nan)), "invalid_field"),
+        "3000 piles at one point": (raw(piles=np.full((3000, 3), 0.1)), "invalid_field"),
+        "overlapping piles": (raw(piles=np.vstack([grid, grid[:1] + 0.001])), "invalid_field"),
+        "five piles": (raw(piles=grid[:5]), "invalid_field"),
+        "millimetres": (raw(piles=grid * 1e3), "invalid_field"),
+        "NaN bounds": (raw(bounds=[nan] * 4), "invalid_field"),
+        "inverted bounds": (raw(bounds=[1.0, 0.0, 1.0, 0.0]), "invalid_field"),
+        "bounds without the piles": (raw(bounds=[0.0, 0.1, 0.0, 0.1]), "invalid_field"),
+        "start outside the bounds": (raw(), "invalid_start"),
+        "start NaN": (raw(start=[nan, 0.15]), "invalid_start"),
+        "start infinite": (raw(start=[float("inf"), 0.15]), "invalid_start"),
+        "target outside the bounds": (raw(start=[0.15, 0.15], target=[3.0, 0.15]), "invalid_target"),
+        "target NaN": (raw(start=[0.15, 0.15], target=[0.15, nan]), "invalid_target"),
+        "negative radius": (raw(start=[0.15, 0.15], target=[0.25, 0.15, -0.05]), "invalid_target"),
+        "infinite radius": (raw(start=[0.15, 0.15], target=[0.25, 0.15, float("inf")]), "invalid_target"),
+        "start in the target area": (raw(start=[0.15, 0.15], target=[0.15, 0.16]), "invalid_target"),
+    }
+
+
+def _plan_verdict(replies: list) -> str:
+    """The one reply's verdict: an ErrorReply's code or a PlanReply's status (AssertionError for anything else:
+    no reply, several, a Zenoh timeout, an undecodable answer)."""
+    assert len(replies) == 1, f"{len(replies)} replies"
+    r = replies[0]
+    if r.ok is not None:
+        rep = P.decode(r.ok.payload.to_bytes(), expect=P.PlanReply)
+        assert rep.status in P.PLAN_STATUSES and rep.planner_id == "p0", rep
+        return rep.status
+    body = r.err.payload.to_bytes()
+    assert body != b"Timeout", "the get timed out"
+    return P.decode(body, expect=P.ErrorReply).code
+
+
+def test_planner_answers_garbage_and_hostile_requests_and_still_plans(zenoh_hub, run_name):
+    """An in-process planner (deploy.planner.PlannerServer) gets thousands of malformed plan requests and a
+    catalogue of hostile ones (`hostile_plans`): every get ends at once with one answer, an ErrorReply
+    "malformed" or a PlanReply with an invalid_* status (never "internal", never a timeout), the refusals are
+    counted in its metrics, and afterwards it still plans a valid request."""
+    from common.terrain import make_terrain
+    from deploy.planner import PlannerServer
+    from deploy.planner_client import PlannerClient
+    from deploy.planning import INVALID, Planner
+
+    rng = np.random.default_rng(1)
+    key = P.keys.planner(run_name, "p0")
+    with open_session(zenoh_hub) as serving, open_session(zenoh_hub) as bus:
+        server = PlannerServer(serving, run_name, "p0", Planner()).start()
+        try:
+            deadline = time.monotonic() + 10
+            while not bus.alive(P.keys.planner_liveliness(run_name)) and time.monotonic() < deadline:
+                time.sleep(0.05)
+
+            def ask(payload: bytes) -> str:
+                """The verdict on `payload`, asked after the last one was answered: never "busy"."""
+                return _plan_verdict(list(bus.get(key, payload=payload, timeout=PLAN_GET_TIMEOUT)))
+
+            for name, (payload, expected) in hostile_plans().items():
+                assert ask(payload) == expected, name
+            good, verdicts = _plan_wire(), {}
+            for _ in range(N_PLAN_MESSAGES):
+                v = ask(generic(rng, good))
+                verdicts[v] = verdicts.get(v, 0) + 1
+            assert set(verdicts) <= {"malformed", "invalid_start"} and verdicts.get("malformed", 0) > 1500, verdicts
+            refused = server.metrics().get("refused_planner", 0)
+            assert refused >= verdicts["malformed"], (refused, verdicts)
+
+            # Still planning: a small valid request on a 7 x 7 grid is answered (any status), and a client gets
+            # a plan on a training field.
+            small = P.PlanRequest(2, _grid(), None, [0.15, 0.15], [0.25, 0.15], 5.0)
+            assert ask(P.encode(small)) in P.PLAN_STATUSES
+            field = make_terrain("E1", 600, 0)
+            with PlannerClient(bus, run_name) as client:
+                rep = client.plan(P.PlanRequest(3, field.piles, list(field.bounds), [0.6, 0.6], [0.9, 0.6], 5.0))
+            assert rep.status not in INVALID and json.loads(rep.plan)["status"] == rep.status, rep
+        finally:
+            server.stop()

@@ -286,3 +286,22 @@ def test_resume_under_other_mdp_switches_is_refused_before_anything_starts(tmp_p
     (run / "checkpoint.pt").write_bytes(b"not a checkpoint")
     r = _cli("deploy.local", "--logdir", str(tmp_path), "--name", "run", "--resume", "--set", "env.cramped_landing=0.25")
     assert r.returncode == 2 and "cannot read" in r.stderr, r.stderr
+
+
+def test_planners_are_children_started_from_the_run_file(tmp_path):
+    """--planners N adds N `deploy.planner` children (role "planner", ids p0…, the run's RunConfig file, logs
+    beside the others), stopped with the workers; none by default. Built only: nothing is started."""
+    from deploy import local
+
+    a = local.parse_args(["--logdir", str(tmp_path), "--name", "run", "--workers", "1", "--planners", "2"])
+    children = local.make_children(a, "run.json")
+    planners = [c for c in children if c.role == "planner"]
+    assert [c.name for c in planners] == ["planner p0", "planner p1"]
+    assert planners[1].cmd == ["deploy.planner", "--run-config", "run.json", "--id", "p1"]
+    assert planners[1].log_path == str(tmp_path / "run" / "logs" / "planner_p1.log")
+    assert {c.role for c in children} == {"learner", "actor", "worker", "planner"}
+    assert ("worker", "planner") in local.STOP_ORDER and set(local.STOP_TIMEOUT) == {c.role for c in children}
+    none = local.make_children(local.parse_args(["--logdir", str(tmp_path), "--name", "run"]), "run.json")
+    assert not any(c.role == "planner" for c in none)
+    with pytest.raises(SystemExit):
+        local.parse_args(["--logdir", str(tmp_path), "--planners", "-1"])
