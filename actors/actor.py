@@ -355,10 +355,10 @@ def main(argv=None) -> int:
     stop = StopFlag()
     from common.bus import open_session
     from common.policy import make_actor
-    from feasibility_workers.tfm import TFM
+    from feasibility_workers.tfm import TFM, field_bounds
 
     env_cfg, run, aid, ac = rc.env(), rc.bus.run, a.id, rc.actor
-    tfm = TFM(env_cfg.robot, env_cfg.tfm)
+    tfm = TFM(env_cfg.robot, env_cfg.tfm, field_bounds=field_bounds(env_cfg.terrain))
     with open_session(rc.bus.endpoint, path=a.config) as bus:
         weights = WeightsFollower(bus, run)
         first = weights.first(stop.event)

@@ -26,9 +26,9 @@ FEASIBILITY = ("tfm", "kinematic")
 
 def make_checker(cfg: EnvConfig):
     """The in-process feasibility decision: endpoint check then NLP ("tfm"), or the endpoint check only."""
-    from feasibility_workers.tfm import TFM
+    from feasibility_workers.tfm import TFM, field_bounds
 
-    tfm = TFM(cfg.robot, cfg.tfm)
+    tfm = TFM(cfg.robot, cfg.tfm, field_bounds=field_bounds(cfg.terrain))
     return tfm.check if cfg.feasibility == "tfm" else tfm.kinematic_check
 
 

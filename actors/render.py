@@ -17,7 +17,7 @@ import numpy as np
 
 from actors.episode import StepRecord, checkpoint_policy, greedy_policy, random_policy, record_episode
 from actors.mdp import BOUNDARY, PileMDP
-from common.config import REGIMES, EnvConfig, checkpoint_env, regime_robot, with_switches
+from common.config import REGIMES, EnvConfig, checkpoint_env, env_piles, env_switches, regime_robot, with_switches
 from common.robot import euler_to_matrix
 
 LEG_COLOURS = ("tab:red", "tab:orange", "tab:olive", "tab:green", "tab:cyan", "tab:purple")
@@ -106,7 +106,13 @@ def main(argv=None) -> int:
     ap.add_argument("--regime", default="default", choices=sorted(REGIMES),
                     help="the robot's regime (common.config.REGIMES; default %(default)s)")
     ap.add_argument("--out", default="plan.png", help="PNG to write (default %(default)s)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="env.FIELD=VALUE",
+                    help="MDP switches over the checkpoint's, e.g. env.terrain.field_size=2.4")
     args = ap.parse_args(argv)
+    try:
+        extra = env_switches(args.set)
+    except ValueError as exc:
+        ap.error(str(exc))
 
     from actors.env import make_checker
 
@@ -115,8 +121,8 @@ def main(argv=None) -> int:
         from common import checkpoint as ckpt
 
         switches = checkpoint_env(ckpt.load(args.policy))
-    cfg = with_switches(EnvConfig(kind=args.env, n_piles=args.piles, feasibility=args.feasibility,
-                                  robot=regime_robot(args.regime)), switches)
+    cfg = with_switches(EnvConfig(kind=args.env, feasibility=args.feasibility, robot=regime_robot(args.regime),
+                                  **env_piles(args.piles)), {**switches, **extra})
     mdp = PileMDP(cfg)
     checker = make_checker(cfg)
     if args.policy == "random":

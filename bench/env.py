@@ -1,6 +1,6 @@
 """Env steps/s: the MDP's own cost (feasibility stubbed out of the timing) vs with the in-process TFM.
 
-    python -m bench.env [--steps 2000] [--env E1] [--piles 600]
+    python -m bench.env [--steps 2000] [--env E1] [--piles 600] [--field-size 1.2] [--boxes 3]
 
 The stub replays the verdicts the real checker gave on the same seeded trajectory, so both runs walk the same
 states (the TorchRL env is seeded like the core, so it walks them too). Timed per step: propose + commit + observe (the MDP core), and the TorchRL
@@ -55,14 +55,22 @@ def main(argv=None) -> int:
     ap.add_argument("--env", default="E1", help="terrain (default %(default)s)")
     ap.add_argument("--piles", type=int, default=600, help="Np (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the episodes and actions (default %(default)s)")
+    ap.add_argument("--field-size", type=float, default=1.2, help="field side, m (default %(default)s; 2.4 with "
+                    "--piles 2400 keeps the training density)")
+    ap.add_argument("--boxes", type=int, default=3, help="kinematic boxes per leg (default %(default)s, the shipped "
+                    "recipe's)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
 
     from actors.env import PileEnv, make_checker
     from actors.mdp import PileMDP
-    from common.config import EnvConfig
+    import dataclasses
 
-    cfg = EnvConfig(kind=args.env, n_piles=args.piles, feasibility="tfm")
+    from common.config import EnvConfig, TerrainConfig, env_piles
+
+    cfg = EnvConfig(kind=args.env, feasibility="tfm", terrain=TerrainConfig(field_size=args.field_size),
+                    **env_piles(args.piles))
+    cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, box_count=args.boxes))
     mdp = PileMDP(cfg)
     tfm = make_checker(cfg)
     actions = _actions(args.steps, args.seed)
@@ -93,6 +101,8 @@ def main(argv=None) -> int:
     out = {
         "env": args.env,
         "piles": args.piles,
+        "field_size": args.field_size,
+        "boxes": args.boxes,
         "steps": args.steps,
         "accepted_share": round(float(accepted), 3),
         "mdp_core_median_ms": round(float(np.median(core)) * 1e3, 4),

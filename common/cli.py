@@ -7,7 +7,8 @@ the field's (`--total-steps` for TrainConfig.total_steps), its type the default'
 
 A flag left out keeps the value of the `--run-config` file (or the dataclass default without one); `--piles`
 sets TrainConfig.n_piles and piles_draw together; `--set`, `--epochs` and `--mini-batch` add overrides of
-PolicyConfig / PPOConfig and the MDP's EnvConfig switches (RunConfig.overrides).
+PolicyConfig / PPOConfig and the MDP's EnvConfig switches (RunConfig.overrides); a training entry point's
+`--preset` (common.config.PRESETS) comes first, so those flags win over it.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ import functools
 import inspect
 import textwrap
 
-from common.config import REGIMES, ActorConfig, BusConfig, RunConfig, TrainConfig, parse_overrides, piles_arg
+from common.config import (PRESETS, REGIMES, ActorConfig, BusConfig, RunConfig, TrainConfig, parse_overrides,
+                           piles_arg, preset_settings)
 
 SECTIONS = {"train": TrainConfig, "bus": BusConfig, "actor": ActorConfig}
 CHOICES = {"env": ("E1", "E2", "E3", "E4"), "feasibility": ("tfm", "kinematic"), "regime": tuple(REGIMES)}
@@ -69,9 +71,16 @@ def add_fields(p: argparse.ArgumentParser, section: str, names, flags: dict[str,
 
 def add_run_arguments(p: argparse.ArgumentParser, train=(), bus=(), actor=(), piles: bool = True,
                       overrides: bool = True, flags: dict[str, str] | None = None, defaults: dict | None = None,
-                      run_file: bool = True) -> None:
+                      run_file: bool = True, preset: bool = False) -> None:
     """--run-config (unless not `run_file`), then the flags of the given fields of each section, --piles and the
-    override flags. `flags`: field → flag name where it differs; `defaults`: field → this entry point's default."""
+    override flags (and with `preset`, --preset: a training entry point). `flags`: field → flag name where it
+    differs; `defaults`: field → this entry point's default."""
+    if preset:
+        p.add_argument("--preset", default="shipped", choices=sorted(PRESETS),
+                       help="training recipe (common.config.PRESETS): 'shipped' (default) the one every shipped "
+                            "policy was trained with (3 boxes, Np 400/500/600, 5 epochs, row minibatches); "
+                            "'paper' the literal reading of the paper (1 box, Np 600, the MDP switches off). "
+                            "--piles, --set, --epochs given here win over it")
     if run_file:
         p.add_argument("--run-config", default=None, metavar="FILE",
                        help="a RunConfig JSON (the launcher's <run dir>/run.json); flags given here override it")
@@ -79,7 +88,8 @@ def add_run_arguments(p: argparse.ArgumentParser, train=(), bus=(), actor=(), pi
         add_fields(p, section, names, flags, defaults)
     if piles:
         p.add_argument("--piles", type=piles_arg, default=argparse.SUPPRESS, metavar="NP[,NP...]",
-                       help="piles per field, Np; several (400,500,600): each episode draws one (default 600)")
+                       help="piles per field, Np; several (400,500,600): each episode draws one (default 600, or "
+                            "the --preset's)")
     if overrides:
         p.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=VALUE",
                        help="PolicyConfig / PPOConfig overrides and MDP switches (EnvConfig, kept in the "
@@ -96,13 +106,18 @@ def run_config(a: argparse.Namespace) -> RunConfig:
     except ValueError as e:
         raise SystemExit(str(e)) from None
     given = vars(a)
+    preset = preset_settings(given["preset"]) if given.get("preset") else {}
     parts = {}
     for section in SECTIONS:
         over = {k.split(".", 1)[1]: v for k, v in given.items() if k.startswith(section + ".")}
-        if section == "train" and "piles" in given:
-            over.update(n_piles=max(a.piles), piles_draw=a.piles if len(set(a.piles)) > 1 else ())
+        if section == "train":
+            piles = given.get("piles") or preset.get("piles")
+            if piles:
+                over.update(n_piles=max(piles), piles_draw=piles if len(set(piles)) > 1 else ())
+            if preset:
+                over["preset"] = given["preset"]
         parts[section] = dataclasses.replace(getattr(rc, section), **over)
-    extra = list(given.get("set") or [])
+    extra = list(preset.get("overrides", ())) + list(given.get("set") or [])
     extra += [f"ppo.{k}={v}" for k, v in (("ppo_epochs", given.get("epochs")), ("mini_batch_size",
                                                                                given.get("mini_batch"))) if v]
     out = RunConfig(**parts, overrides=rc.overrides + tuple(extra))

@@ -84,7 +84,7 @@ one-box kinematic-only policies shipped before RobotConfig.box_count (validation
 the share of their accepted transitions that the full TFM of the regime accepts is 0.61 on E3 (0.87 at
 T = 0.15 s, μ = 0.15; 0.81 at T = 0.12 s, μ = 0.2), against 1.0 in the default regime. The shipped
 kinematic-only policies: 0.02 on E1, 0.43 on E3 (evaluation seed 1, Np 600, 100 episodes), while the TFM
-policies trained in it (checkpoints/dynamic) reach every target there (README, "Where the dynamics decide")."""
+policies trained in it (checkpoints/dynamic) reach every target there (docs/dynamic.md)."""
 
 
 def regime_robot(regime: str) -> "RobotConfig":
@@ -114,6 +114,22 @@ class TerrainConfig:
     """Radius of a pile's top, for executing plans in physics (`physics/`; the planner treats piles as points).
     Neighbouring piles at the minimum spacing (30 mm) keep 6 mm between their rims; a 7 mm foot sphere stands
     on the top while its centre is within this radius of the pile's axis."""
+
+    def __post_init__(self):
+        """Refuse values no field can be made of (every field is settable: `--set env.terrain.FIELD=V`)."""
+        checks = (
+            ("field_size", 0.3 <= self.field_size <= 20.0, "a side in [0.3, 20] m"),
+            ("min_spacing", 0.0 < self.min_spacing <= 0.5, "in (0, 0.5] m"),
+            ("height_range", 0.0 <= self.height_range <= 0.5, "in [0, 0.5] m"),
+            ("stair_width", 0.02 <= self.stair_width <= self.field_size, "in [0.02 m, field_size]"),
+            ("stair_height", -0.2 <= self.stair_height <= 0.2, "in [-0.2, 0.2] m (negative: stairs down)"),
+            ("pile_radius", 0.0 < self.pile_radius <= self.min_spacing / 2, "in (0, min_spacing / 2]: tops may not "
+             "overlap"),
+        )
+        for name, ok, want in checks:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and ok):
+                raise ValueError(f"TerrainConfig.{name} = {value!r}: must be {want}")
 
 
 @dataclass(frozen=True)
@@ -407,6 +423,9 @@ class TrainConfig:
     """TensorBoard and checkpoint root; a run writes to <logdir>/<name>/."""
     name: str = ""
     """Run name; empty: <env>_<feasibility>_<piles>_s<seed>."""
+    preset: str = ""
+    """The named recipe (PRESETS) the run's command started from; its settings are already in n_piles,
+    piles_draw and RunConfig.overrides (a record, not applied again)."""
     seed: int = 0
     """Seeds the networks, the learner and the environments."""
     resume: bool = False
@@ -467,7 +486,7 @@ class BusConfig:
     """Actors run the TFM's stages before the NLP themselves (validation, endpoint check, certificate) and send
     only the requests the certificate could not decide to the pool. False: actors run the endpoint check only
     and every kinematically valid request travels to a worker, which runs the certificate there. Measured with
-    bench.pipeline: see the README's runtime table."""
+    bench.pipeline: see docs/runtime.md."""
 
 
 @dataclass(frozen=True)
@@ -549,6 +568,31 @@ def config_from_dict(cls, d: dict):
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
+PAPER_MDP = ("env.candidate_metric=euclidean", "env.stance_projection=false", "env.stance_slide=false",
+             "env.reach_projection=false", "env.selector_mapping=all", "env.selector_ranking=reached",
+             "env.count_stalls=false", "env.stall_escape=false", "env.reach_within_friction=false",
+             "env.cramped_landing=0")
+"""The MDP read literally (EnvConfig: every switch marked "not in the paper" off, eq. (3) over all n_p
+Euclidean-nearest piles)."""
+PRESETS: dict[str, dict] = {
+    "shipped": {"piles": (400, 500, 600),
+                "overrides": ("env.robot.box_count=3", "ppo.ppo_epochs=5", "ppo.minibatch_by=rows")},
+    "paper": {"piles": (600,), "overrides": PAPER_MDP},
+}
+"""Named training recipes (`--preset` of deploy.local and deploy.serial), applied before the command's own
+--piles / --set / --epochs (which win). "shipped" (the default): the recipe of every shipped policy — three
+kinematic boxes per leg, Np drawn from 400/500/600 per episode, 5 PPO epochs, minibatches of whole rows — with the
+MDP's switches at their defaults. "paper": the literal reading of the paper — one box (eq. 7), Np 600, the PPO
+defaults (10 epochs, random frames) and PAPER_MDP."""
+
+
+def preset_settings(name: str) -> dict:
+    """A PRESETS entry; ValueError listing the names for an unknown one."""
+    if name not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {name!r}")
+    return PRESETS[name]
+
+
 def piles_arg(text: str) -> tuple[int, ...]:
     """The --piles option: one Np ("600") or several ("400,500,600": each episode draws one)."""
     try:
@@ -585,8 +629,9 @@ ENV_OWNED = ("kind", "n_piles", "piles_draw", "max_piles", "feasibility", "max_s
 
 def parse_overrides(items) -> dict[str, dict]:
     """{"policy": {...}, "ppo": {...}, "env": {...}} from SECTION.FIELD=VALUE strings, values typed like the
-    field default. "env" sets the MDP's switches (EnvConfig fields other than ENV_OWNED, and the robot model's
-    scalar fields as "robot.FIELD", on top of --regime's robot): a run trains under them and its checkpoints keep
+    field default. "env" sets the MDP's switches (EnvConfig fields other than ENV_OWNED, the robot model's
+    scalar fields as "robot.FIELD", on top of --regime's robot, and the fields' as "terrain.FIELD"; a TerrainConfig
+    they make that no field can be made of is refused here with the reason): a run trains under them and its checkpoints keep
     them (`checkpoint_env`), so evaluation uses the MDP the policy learned in (`with_switches`)."""
     classes = {"policy": PolicyConfig, "ppo": PPOConfig, "env": EnvConfig}
     out: dict[str, dict] = {name: {} for name in classes}
@@ -596,12 +641,14 @@ def parse_overrides(items) -> dict[str, dict]:
         if section not in classes or not value:
             raise SystemExit(f"--set {item!r}: expected policy.FIELD=VALUE, ppo.FIELD=VALUE or env.FIELD=VALUE")
         cls, attr = classes[section], name
-        if section == "env" and name.startswith("robot."):
-            cls, attr = RobotConfig, name[len("robot."):]
+        nested = {"robot.": RobotConfig, "terrain.": TerrainConfig}
+        for prefix, sub in nested.items():
+            if section == "env" and name.startswith(prefix):
+                cls, attr = sub, name[len(prefix):]
         fields = {f.name: f for f in dataclasses.fields(cls)}
         default = getattr(cls(), attr, None)
         if attr not in fields or (cls is EnvConfig and attr in ENV_OWNED) or (
-                cls is RobotConfig and not isinstance(default, (int, float))):
+                cls in nested.values() and not isinstance(default, (int, float))):
             why = ("is set by the run's own options" if cls is EnvConfig and attr in ENV_OWNED else
                    "has no such field" if attr not in fields else "is not a scalar")
             raise SystemExit(f"--set {item!r}: {cls.__name__}.{attr} {why}")
@@ -609,7 +656,25 @@ def parse_overrides(items) -> dict[str, dict]:
             out[section][name] = typed_like(default, value)
         except ValueError:
             raise SystemExit(f"--set {item!r}: {value!r} is not a {type(default).__name__}") from None
+    terrain = {k[len("terrain."):]: v for k, v in out["env"].items() if k.startswith("terrain.")}
+    try:
+        TerrainConfig(**terrain)
+    except ValueError as exc:
+        raise SystemExit(f"--set: {exc}") from None
     return out
+
+
+def env_switches(items) -> dict:
+    """The MDP switches of `--set env.FIELD=VALUE ...` items (`parse_overrides`'s "env" section) for entry points
+    that run a checkpoint's policy: policy. and ppo. items are refused (the policy is the checkpoint's).
+    ValueError names the bad item."""
+    try:
+        over = parse_overrides(items or ())
+    except SystemExit as exc:  # its message names the bad item
+        raise ValueError(str(exc)) from None
+    if over["policy"] or over["ppo"]:
+        raise ValueError("--set takes env.FIELD=VALUE only here (the policy is the checkpoint's)")
+    return over["env"]
 
 
 def typed_like(default, value: str):
@@ -623,10 +688,12 @@ def typed_like(default, value: str):
 
 
 def with_switches(cfg: "EnvConfig", switches: dict) -> "EnvConfig":
-    """`cfg` under MDP switches ({field: value}, "robot.FIELD" keys for the robot model; `parse_overrides`)."""
-    robot = {k[len("robot."):]: v for k, v in switches.items() if k.startswith("robot.")}
-    plain = {k: v for k, v in switches.items() if not k.startswith("robot.")}
-    return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, **robot), **plain)
+    """`cfg` under MDP switches ({field: value}; "robot.FIELD" and "terrain.FIELD" keys for the robot model and
+    the fields; `parse_overrides`)."""
+    sub = {p: {k[len(p) + 1:]: v for k, v in switches.items() if k.startswith(p + ".")} for p in ("robot", "terrain")}
+    plain = {k: v for k, v in switches.items() if not k.startswith(("robot.", "terrain."))}
+    return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, **sub["robot"]),
+                               terrain=dataclasses.replace(cfg.terrain, **sub["terrain"]), **plain)
 
 
 def checkpoint_env(state: dict) -> dict:

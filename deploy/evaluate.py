@@ -25,6 +25,8 @@ Metrics (per episode, then over episodes; `episode_metrics` and `aggregate`):
                stall_escape): how much of the walking the MDP's repair did rather than the policy.
   relanded     share of all steps whose swing footholds ReachSearch.best_landing chose instead of the selectors
                (EnvConfig.stall_escape and cramped_landing).
+  policy_alone (--policy-alone) ASR, AES, outcomes, ... of the same episodes with those repairs off
+               (REPAIRS_OFF): what the policy does on its own.
   outcomes     failure taxonomy, share of episodes (`outcome`): success; stuck (a run of >= STUCK_RUN consecutive
                rejections with the same reason, the deterministic policy repeating itself, or no step accepted
                at all); boundary (the same,
@@ -57,7 +59,7 @@ import numpy as np
 
 from actors.episode import StepRecord
 from actors.mdp import STALL_MOVE
-from common.config import (REGIMES, EnvConfig, checkpoint_env, env_piles, parse_overrides, regime_robot,
+from common.config import (REGIMES, EnvConfig, checkpoint_env, env_piles, env_switches, regime_robot,
                            with_switches)
 from common.terrain import KINDS
 from common.transition import FeasibilityResult, TransitionRequest
@@ -197,11 +199,11 @@ def build_context(checkpoint: str, env: str, piles: int, feasibility: str, max_s
     from actors.env import make_checker
     from actors.episode import checkpoint_policy
     from actors.mdp import PileMDP
-    from feasibility_workers.tfm import TFM
+    from feasibility_workers.tfm import TFM, field_bounds
 
     cfg = with_switches(EnvConfig(kind=env, feasibility=feasibility, max_steps=max_steps, robot=regime_robot(regime),
                                   **env_piles(piles)), mdp_switches(checkpoint, switches))
-    full_check = TFM(cfg.robot, cfg.tfm).check if feasibility == "kinematic" else None
+    full_check = TFM(cfg.robot, cfg.tfm, field_bounds=field_bounds(cfg.terrain)).check if feasibility == "kinematic" else None
     return {"mdp": PileMDP(cfg), "checker": make_checker(cfg), "full_check": full_check,
             "act": checkpoint_policy(checkpoint, deterministic=not sample), "max_steps": max_steps,
             "sample": sample, "checkpoint": checkpoint, "regime": regime}
@@ -268,12 +270,28 @@ def validate(checkpoint: str, env: str, piles: int, episodes: int, feasibility: 
     return checkpoint, {k: int(v) for k, v in counters.items()}
 
 
+REPAIRS_OFF = {"reach_projection": False, "stall_escape": False, "cramped_landing": 0.0}
+"""The MDP switches that turn its repairs off (the reach repair, the stall escape, cramped landing): what the
+`policy_alone` figure runs under."""
+ALONE_KEYS = ("ASR", "AES", "AER", "mean_steps", "acceptance", "repaired", "relanded", "outcomes", "stuck_reasons",
+              "mean_final_dist_mm")
+
+
 def evaluate(checkpoint: str, env: str, piles: int = 600, episodes: int = 100, seed: int = 0,
              feasibility: str = "tfm", workers: int | None = None, max_steps: int = 300, *,
              sample: bool = False, progress: bool = True, pool: bool | None = None, regime: str = "default",
-             switches: dict | None = None) -> dict:
+             switches: dict | None = None, policy_alone: bool = False) -> dict:
     """Run the protocol; returns {"config", "episodes", "aggregate"}. `pool` None: a process pool iff
-    workers > 1 (True forces one, for tests). `switches`: MDP switches over the checkpoint's own."""
+    workers > 1 (True forces one, for tests). `switches`: MDP switches over the checkpoint's own.
+    `policy_alone`: also run the same episodes with the MDP's repairs off (REPAIRS_OFF) and put their ALONE_KEYS
+    in aggregate["policy_alone"]: the policy's own skill, beside the repaired share."""
+    if policy_alone:
+        out = evaluate(checkpoint, env, piles, episodes, seed, feasibility, workers, max_steps, sample=sample,
+                       progress=progress, pool=pool, regime=regime, switches=switches)
+        alone = evaluate(checkpoint, env, piles, episodes, seed, feasibility, workers, max_steps, sample=sample,
+                         progress=progress, pool=pool, regime=regime, switches={**(switches or {}), **REPAIRS_OFF})
+        out["aggregate"]["policy_alone"] = {k: alone["aggregate"][k] for k in ALONE_KEYS}
+        return out
     workers = min(workers or os.cpu_count() or 1, max(episodes, 1))
     checkpoint, counters = validate(checkpoint, env, piles, episodes, feasibility, workers, max_steps)
     regime_robot(regime)  # an unknown regime is refused before any process starts
@@ -338,19 +356,21 @@ def main(argv: list[str] | None = None) -> int:
                     help="sample actions from the policy instead of the paper's deterministic mean (a supplement: "
                          "a deterministic policy repeats a rejected action while the state stays)")
     ap.add_argument("--set", nargs="*", default=[], metavar="env.FIELD=VALUE",
-                    help="MDP switches (EnvConfig fields) over those the checkpoint trained under, for an A/B, "
-                         "e.g. env.cramped_landing=0")
+                    help="MDP switches (EnvConfig fields, env.robot.FIELD, env.terrain.FIELD) over those the "
+                         "checkpoint trained under, e.g. env.cramped_landing=0 env.terrain.height_range=0.045")
+    ap.add_argument("--policy-alone", action="store_true",
+                    help="also run the episodes with the MDP's repairs off (reach repair, stall escape, cramped "
+                         "landing): aggregate.policy_alone, the policy's own skill")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     a = ap.parse_args(argv)
     try:
-        over = parse_overrides(a.set)
-    except SystemExit as exc:  # its message names the bad item
+        switches = env_switches(a.set)
+    except ValueError as exc:
         ap.error(str(exc))
-    if over["policy"] or over["ppo"]:
-        ap.error("--set takes env.FIELD=VALUE only here (the policy is the checkpoint's)")
     try:
         result = evaluate(a.checkpoint, a.env, a.piles, a.episodes, a.seed, a.feasibility, a.workers, a.max_steps,
-                          sample=a.sample, progress=not a.quiet, regime=a.regime, switches=over["env"])
+                          sample=a.sample, progress=not a.quiet, regime=a.regime, switches=switches,
+                          policy_alone=a.policy_alone)
     except (ValueError, FileNotFoundError) as exc:
         print(f"deploy.evaluate: error: {exc}", file=sys.stderr)
         return 2

@@ -47,7 +47,7 @@ import numpy as np
 
 from actors.episode import StepRecord
 from actors.mdp import PileMDP, State
-from common.config import REGIMES
+from common.config import REGIMES, env_switches
 from common.plan import SCHEMA, SCHEMA_VERSION, build_motion, check_plan, load_plan
 from common.robot import TRIPODS, Hexapod
 
@@ -94,10 +94,10 @@ def robot_summary(robot: Hexapod) -> dict:
 
 def _tfm_for(mdp: PileMDP, tfm=None):
     """`tfm` if given (its robot must be the MDP's), else a new TFM(mdp.cfg.robot, mdp.cfg.tfm)."""
-    from feasibility_workers.tfm import TFM
+    from feasibility_workers.tfm import TFM, field_bounds
 
     if tfm is None:
-        return TFM(mdp.cfg.robot, mdp.cfg.tfm)
+        return TFM(mdp.cfg.robot, mdp.cfg.tfm, field_bounds=field_bounds(mdp.cfg.terrain))
     if tfm.robot.cfg != mdp.cfg.robot:
         raise ValueError("the TFM given to build_plan has another robot than the MDP")
     return tfm
@@ -181,15 +181,16 @@ def build_plan(mdp: PileMDP, records: Sequence[StepRecord], source: dict | None 
 
 
 def export_plan(checkpoint: str, env: str = "E3", piles: int = 600, seed: int = 0, feasibility: str = "tfm",
-                episode: int = 0, max_steps: int = 300, regime: str = "default") -> dict:
-    """Run episode `episode` of evaluation seed `seed` (deploy.evaluate) and return its plan."""
+                episode: int = 0, max_steps: int = 300, regime: str = "default", switches: dict | None = None) -> dict:
+    """Run episode `episode` of evaluation seed `seed` (deploy.evaluate, MDP `switches` over the checkpoint's)
+    and return its plan."""
     import torch
 
     from deploy.evaluate import build_context, validate
 
     torch.set_num_threads(1)
     checkpoint, _ = validate(checkpoint, env, piles, 1, feasibility, 1, max_steps)
-    ctx = build_context(checkpoint, env, piles, feasibility, max_steps, regime=regime)
+    ctx = build_context(checkpoint, env, piles, feasibility, max_steps, regime=regime, switches=switches)
     return plan_episode(ctx, seed, episode)
 
 
@@ -255,11 +256,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="the robot's regime (common.config.REGIMES; default %(default)s)")
     ap.add_argument("--out", default="plan.json", help="plan JSON: footholds, CoM, attitude, joint angles")
     ap.add_argument("--png", default=None, help="also draw the coxa angles (Fig. 6) to this PNG")
+    ap.add_argument("--set", nargs="*", default=[], metavar="env.FIELD=VALUE",
+                    help="MDP switches over the checkpoint's (as deploy.evaluate), e.g. env.terrain.stair_height=0.035")
     a = ap.parse_args(argv)
     if a.episode < 0:
         ap.error("--episode must be at least 0")
     try:
-        plan = export_plan(a.checkpoint, a.env, a.piles, a.seed, a.feasibility, a.episode, a.max_steps, a.regime)
+        switches = env_switches(a.set)
+    except ValueError as exc:
+        ap.error(str(exc))
+    try:
+        plan = export_plan(a.checkpoint, a.env, a.piles, a.seed, a.feasibility, a.episode, a.max_steps, a.regime,
+                           switches)
     except (ValueError, FileNotFoundError) as exc:
         print(f"deploy.export: error: {exc}", file=sys.stderr)
         return 2

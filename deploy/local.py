@@ -17,8 +17,14 @@ checkpoint. At exit the launcher writes <logdir>/<name>/local_summary.json (exit
 role, the steady-state window between the learner's first and last update: training steps/s, worker busy
 fraction, CPU per role).
 
+The defaults are the recipe of the shipped policies (`--preset shipped`: three kinematic boxes, Np drawn from
+400/500/600, 5 PPO epochs, row minibatches); `--preset paper` is the literal reading of the paper
+(common.config.PRESETS). When training ends (or after Ctrl-C, once a checkpoint exists) the final policy is
+evaluated on --final-eval episodes (default 50) of a held-out evaluation seed, in parallel, and printed beside
+the paper's Table 2 row: the line with "held-out ASR" near the end of the output.
+
 Ctrl-C or SIGTERM: actors, then the learner (it finishes its update and writes a final checkpoint), then the
-workers and planners are stopped; exit 0. A second Ctrl-C kills them at once.
+workers and planners are stopped; exit 0. A second Ctrl-C kills them at once (and skips the evaluation).
 
 Supervision (`deploy.supervisor`): a worker, planner, actor or learner that dies is reported with the end of its
 log and started again after a backoff (1 s, doubling per recent restart, at most 30 s); the learner restarts with
@@ -70,7 +76,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                                 "frames_per_batch", "max_policy_lag", "plan_every", "checkpoint_every",
                                 "max_episode_steps"),
                       bus=("actor_certificate",), actor=("envs", "segment"), run_file=False,
-                      flags={"envs": "--envs-per-actor"}, defaults={"total_steps": 200_000})
+                      flags={"envs": "--envs-per-actor"}, defaults={"total_steps": 200_000}, preset=True)
     p.add_argument("--endpoint", default=None, help="router endpoint to listen on (default: a free loopback port)")
     p.add_argument("--learner-threads", type=int, default=1,
                    help="torch threads of the learner (0: torch's default). Default 1: with actors and workers "
@@ -78,12 +84,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--restarts", type=int, default=RestartPolicy().budget,
                    help="restarts allowed per process within 10 minutes before it is given up (0: none; "
                         "default %(default)s)")
+    p.add_argument("--final-eval", type=int, default=50, metavar="EPISODES",
+                   help="at the end (also after Ctrl-C, once a checkpoint exists) evaluate the final policy on "
+                        "this many episodes of a held-out evaluation seed, in parallel, and print it beside the "
+                        "paper's Table 2 row (0: none; default %(default)s)")
+    p.add_argument("--final-eval-seed", type=int, default=1, help="its evaluation seed (deploy.evaluate)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     a = p.parse_args(argv)
     if a.actors < 1:
         p.error("--actors must be at least 1")
     if a.planners < 0:
         p.error("--planners must be at least 0")
+    if a.final_eval < 0:
+        p.error("--final-eval must be at least 0")
     rc = run_config(a).named()
     name = rc.train.name
     a.rc = dataclasses.replace(
@@ -371,12 +384,43 @@ def main(argv=None) -> int:
             stop_in_order(groups, force=lambda: sig.count > 1)
             mon.drain()
     summary = _summary(a, endpoint, children, mon, window, end, code, reason, time.monotonic() - t_start, sup)
+    ckpt_file = os.path.join(run_dir, "checkpoint.pt")
+    if a.final_eval and sig.count <= 1 and os.path.isfile(ckpt_file):
+        summary["held_out"] = held_out(a, ckpt_file)
     with open(os.path.join(run_dir, "local_summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     learner = next(c for c in children if c.role == "learner")
     print(f"[local] {reason}; exit {code} (learner exit {learner.returncode}); summary "
           f"{os.path.join(run_dir, 'local_summary.json')}", flush=True)
     return code
+
+
+def held_out(a, checkpoint: str) -> dict:
+    """Evaluate the run's final checkpoint on --final-eval episodes of evaluation seed --final-eval-seed (at
+    the run's largest Np, in parallel on every core; deploy.evaluate's protocol) and print it beside the paper's
+    Table 2 row. Never raises: a failed evaluation is reported, the run's result stands."""
+    from deploy.evaluate import evaluate
+    from deploy.table2 import PAPER
+
+    t = a.rc.train
+    t0 = time.monotonic()
+    print(f"[local] evaluating the final policy: {a.final_eval} episodes of held-out evaluation seed "
+          f"{a.final_eval_seed}, {t.env} Np {t.n_piles}", flush=True)
+    try:
+        res = evaluate(checkpoint, t.env, t.n_piles, a.final_eval, a.final_eval_seed, t.feasibility,
+                       workers=min(os.cpu_count() or 1, a.final_eval), regime=t.regime)
+    except Exception as e:  # noqa: BLE001 - the training result stands; say why there is no evaluation
+        print(f"[local] held-out evaluation failed: {type(e).__name__}: {e}", flush=True)
+        return {"error": f"{type(e).__name__}: {e}"}
+    agg = res["aggregate"]
+    paper = PAPER.get((t.n_piles, t.env, t.feasibility)) if t.regime == "default" else None
+    beside = lambda k, f: f" (paper {f.format(paper[k])})" if paper and paper.get(k) is not None else ""  # noqa: E731
+    mode = "with TFM" if t.feasibility == "tfm" else "without TFM (kinematic)"
+    print(f"[local] held-out ASR {agg['ASR']:.2f}{beside('ASR', '{:.2f}')} | AES {agg['AES']:.3f}"
+          f"{beside('AES', '{:.3f}')} | repaired {agg['repaired']:.2f} | {a.final_eval} episodes, evaluation seed "
+          f"{a.final_eval_seed}, {t.env} Np {t.n_piles} {mode}, {time.monotonic() - t0:.0f} s", flush=True)
+    return {"episodes": a.final_eval, "seed": a.final_eval_seed, "env": t.env, "piles": t.n_piles,
+            "aggregate": agg, "paper": paper, "wall_s": time.monotonic() - t0}
 
 
 def _summary(a, endpoint, children, mon: Monitor, window, end, code, reason, wall, sup: Supervisor) -> dict:

@@ -266,13 +266,15 @@ class Planner:
             self._policies[resolved] = p
         return p
 
-    def tfm(self, cfg: EnvConfig):
-        from feasibility_workers.tfm import TFM
+    def tfm(self, cfg: EnvConfig, bounds=None):
+        """The TFM of `cfg`'s robot (built once), validating positions against `bounds` (default the rectangle
+        of cfg.terrain's generated fields)."""
+        from feasibility_workers.tfm import TFM, field_bounds
 
         key = (cfg.robot, cfg.tfm)
         if key not in self._tfms:
             self._tfms[key] = TFM(cfg.robot, cfg.tfm)
-        return self._tfms[key]
+        return self._tfms[key].on_field(field_bounds(cfg.terrain) if bounds is None else bounds)
 
     def warm(self) -> None:
         """Load every policy this planner may choose (a service does it before it says ready)."""
@@ -295,7 +297,7 @@ class Planner:
         pol = self.policy(path, kind)  # loaded once per planner (Planner.warm), not counted in the budget
         cfg = dataclasses.replace(pol.mdp_cfg, kind=kind, max_steps=self.max_steps,
                                   max_piles=max(EnvConfig.max_piles, terrain.n))
-        tfm = self.tfm(cfg)
+        tfm = self.tfm(cfg, terrain.bounds)
         t0, budget = time.monotonic(), Budget.of(budget_s)
         radius = pol.mdp_cfg.target_radius if radius is None else float(radius)
         choice = {"checkpoint": pol.path, "terrain_class": kind, "why": why}

@@ -39,7 +39,7 @@ def parse_args(argv=None) -> tuple[RunConfig, argparse.Namespace]:
     p = parser("python -m deploy.serial", __doc__)
     add_run_arguments(p, train=("env", "total_steps", "feasibility", "regime", "logdir", "name", "resume", "seed", "num_envs",
                                 "frames_per_batch", "checkpoint_every", "plan_every", "max_episode_steps",
-                                "certificate"), run_file=False)
+                                "certificate"), run_file=False, preset=True)
     p.add_argument("--lr", type=float, default=None, help="override PPOConfig.lr")
     p.add_argument("--entropy-coeff", type=float, default=None, help="override PPOConfig.entropy_coeff")
     p.add_argument("--parallel", action="store_true", help="step the environments in worker processes")

@@ -43,7 +43,7 @@ import time
 
 import numpy as np
 
-from common.config import REGIMES, typed_like
+from common.config import REGIMES, env_switches, typed_like
 from deploy.progress import fmt_eta
 
 FEASIBILITY = ("tfm", "kinematic")
@@ -51,19 +51,25 @@ FEASIBILITY = ("tfm", "kinematic")
 
 # ----- options ---------------------------------------------------------------------------------------------------
 def parse_settings(items) -> dict[str, dict]:
-    """{"physics": {...}, "controller": {...}, "tolerance": {...}} from SECTION.FIELD=VALUE strings, typed like
-    the field's default; ValueError names a bad item."""
+    """{"physics": {...}, "controller": {...}, "tolerance": {...}, "env": {...}} from SECTION.FIELD=VALUE strings,
+    typed like the field's default ("env": MDP switches, common.config.env_switches); ValueError names a bad
+    item."""
     from physics.controller import ControllerConfig
     from physics.executor import Tolerances
     from physics.model import PhysicsConfig
 
     classes = {"physics": PhysicsConfig, "controller": ControllerConfig, "tolerance": Tolerances}
     out: dict[str, dict] = {k: {} for k in classes}
+    env = [item for item in items or () if item.startswith("env.")]
+    out["env"] = env_switches(env)  # MDP switches of the planning (with --checkpoint), as deploy.evaluate's
     for item in items or ():
+        if item in env:
+            continue
         key, _, value = item.partition("=")
         section, _, name = key.partition(".")
         if section not in classes or not value:
-            raise ValueError(f"--set {item!r}: expected physics.FIELD=V, controller.FIELD=V or tolerance.FIELD=V")
+            raise ValueError(f"--set {item!r}: expected physics.FIELD=V, controller.FIELD=V, tolerance.FIELD=V or "
+                             "env.FIELD=V")
         fields = {f.name for f in dataclasses.fields(classes[section])}
         if name not in fields:
             raise ValueError(f"--set {item!r}: {classes[section].__name__} has no field {name!r}")
@@ -131,8 +137,8 @@ def _init_worker(checkpoint, env, piles, feasibility, max_steps, regime, setting
 
     torch.set_num_threads(1)
     try:
-        _WORKER.update(ctx=build_context(checkpoint, env, piles, feasibility, max_steps, regime=regime),
-                       settings=settings)
+        _WORKER.update(ctx=build_context(checkpoint, env, piles, feasibility, max_steps, regime=regime,
+                                         switches=settings.get("env")), settings=settings)
     except Exception as exc:  # noqa: BLE001 - reported by the first task
         _WORKER["error"] = f"{type(exc).__name__}: {exc}"
 
@@ -263,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="processes (default: all cores; 1: in process)")
     ap.add_argument("--max-steps", type=int, default=300, help="episode cap (the paper's 300)")
     ap.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=V",
-                    help="physics.FIELD, controller.FIELD or tolerance.FIELD overrides (e.g. physics.kp=150)")
+                    help="physics.FIELD, controller.FIELD or tolerance.FIELD overrides (e.g. physics.kp=150), and "
+                         "with --checkpoint env.FIELD MDP switches (e.g. env.terrain.height_range=0.045)")
     ap.add_argument("--out", default=None, help="JSON with the config, every episode and the aggregate")
     ap.add_argument("--png", default=None, help="filmstrip of the (first) executed episode")
     ap.add_argument("--video", default=None, help="animated GIF of the (first) executed episode")
@@ -322,7 +329,8 @@ def _first_pictures(result: dict, settings: dict, png: str | None, video: str | 
     from deploy.export import plan_episode
 
     c = result["config"]
-    ctx = build_context(c["checkpoint"], c["env"], c["piles"], c["feasibility"], c["max_steps"], regime=c["regime"])
+    ctx = build_context(c["checkpoint"], c["env"], c["piles"], c["feasibility"], c["max_steps"], regime=c["regime"],
+                        switches=settings.get("env"))
     sim, ex = execute(plan_episode(ctx, c["seed"], 0), settings, trace=True)
     return _pictures(sim, ex, png, video)
 

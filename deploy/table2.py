@@ -64,7 +64,8 @@ def checkpoint_for(root: str, env: str, mode: str) -> tuple[str | None, str, str
 
 
 def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps: int,
-             sample: bool = False, regime: str = "default", piles_grid: tuple[int, ...] = PILES) -> dict:
+             sample: bool = False, regime: str = "default", piles_grid: tuple[int, ...] = PILES,
+             policy_alone: bool = False) -> dict:
     cells, notes = [], []
     for env in (*ENVS, "E4"):
         for mode in MODES:
@@ -81,7 +82,7 @@ def run_grid(root: str, episodes: int, seed: int, workers: int | None, max_steps
                     print(f"[table2] {env} {where} {MODE_LABEL[mode]}: {path}", file=sys.stderr, flush=True)
                     try:
                         cell["ours"] = evaluate(path, env, piles, episodes, seed, mode, workers, max_steps,
-                                                sample=sample, regime=regime)["aggregate"]
+                                                sample=sample, regime=regime, policy_alone=policy_alone)["aggregate"]
                     except (ValueError, FileNotFoundError) as exc:
                         notes.append(f"{env} {where} {MODE_LABEL[mode]}: evaluation failed: {exc}")
                 cells.append(cell)
@@ -118,6 +119,13 @@ def _taxonomy(cell: dict | None) -> str:
     return " · ".join(parts)
 
 
+def _alone(cell: dict | None) -> str:
+    out = (cell or {}).get("ours") or {}
+    if "policy_alone" not in out:
+        return ""
+    return f"{100 * out['policy_alone']['ASR']:.0f}% · {out['repaired']:.2f}"
+
+
 def markdown(result: dict) -> str:
     c = result["config"]
     find = {(x["env"], x["piles"], x["trained"]): x for x in result["cells"]}
@@ -144,6 +152,12 @@ def markdown(result: dict) -> str:
               "| Np | " + " | ".join(f"{e} {MODE_LABEL[m]}" for e, m in cols) + " |", "|---|" + "---|" * len(cols)]
     for piles in grid:
         lines.append(f"| {piles} | " + " | ".join(_taxonomy(find.get((e, piles, m))) for e, m in cols) + " |")
+    if any((x["ours"] or {}).get("policy_alone") for x in result["cells"]):
+        lines += ["", "## The policy alone (`--policy-alone`: the same episodes with the MDP's repairs off)", "",
+                  "ASR with the repairs off · share of steps the repairs changed with them on (`repaired`).", "",
+                  "| Np | " + " | ".join(f"{e} {MODE_LABEL[m]}" for e, m in cols) + " |", "|---|" + "---|" * len(cols)]
+        for piles in grid:
+            lines.append(f"| {piles} | " + " | ".join(_alone(find.get((e, piles, m))) for e, m in cols) + " |")
     lines += ["", "## E4 (fixed course; the paper gives no numbers)", "",
               "| Metric | " + " | ".join(MODE_LABEL[m] for m in MODES) + " |", "|---|" + "---|" * len(MODES)]
     e4 = [find[("E4", None, m)] for m in MODES]
@@ -153,6 +167,8 @@ def markdown(result: dict) -> str:
         ours = [find[("E4", None, m)]["ours"] for m in MODES]
         lines.append(f"| {metric} | " + " | ".join("—" if o is None else _fmt(metric, o[metric]) for o in ours) + " |")
     lines.append("| outcomes | " + " | ".join(_taxonomy(x) for x in e4) + " |")
+    if any((x["ours"] or {}).get("policy_alone") for x in e4):
+        lines.append("| policy alone · repaired | " + " | ".join(_alone(x) for x in e4) + " |")
     trained = {}
     for x in result["cells"]:
         if x["checkpoint"] and x.get("switches") is not None:
@@ -184,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the robot's regime (common.config.REGIMES): evaluate checkpoints trained in it")
     ap.add_argument("--piles", default=",".join(map(str, PILES)),
                     help="the Np rows to evaluate, a subset of %(default)s (E4 has its one course)")
+    ap.add_argument("--policy-alone", action="store_true",
+                    help="also evaluate every cell with the MDP's repairs off (deploy.evaluate --policy-alone)")
     a = ap.parse_args(argv)
     if a.episodes < 1:
         ap.error("--episodes must be at least 1")
@@ -193,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
         grid = ()
     if not grid or any(n not in PILES for n in grid):
         ap.error(f"--piles must list values among {','.join(map(str, PILES))}, got {a.piles!r}")
-    result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, a.max_steps, a.sample, a.regime, grid)
+    result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, a.max_steps, a.sample, a.regime, grid,
+                      a.policy_alone)
     md = markdown(result)
     for path, text in ((a.out_md, md), (a.out_json, json.dumps(result, indent=1))):
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

@@ -25,6 +25,7 @@ This module does not touch thread settings: worker processes set OMP/OPENBLAS/MK
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 
@@ -42,6 +43,12 @@ NU = 9
 """Controls per interval: the forces of the three stance legs, scaled by m g."""
 
 DEFAULT_FIELD = (0.0, TerrainConfig().field_size, 0.0, TerrainConfig().field_size)
+
+
+def field_bounds(terrain: TerrainConfig) -> tuple[float, float, float, float]:
+    """The rectangle generated fields of `terrain` span ([0, field_size]²): what a TFM validates positions
+    against (`TFM(..., field_bounds=)`; a field from a file passes its own bounds, `TFM.on_field`)."""
+    return (0.0, terrain.field_size, 0.0, terrain.field_size)
 """(x_min, x_max, y_min, y_max) of the pile field used by `validate` unless told otherwise."""
 
 _TIME_LIMIT_STATUSES = ("Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
@@ -310,6 +317,12 @@ class TFM:
 
             self.certifier = Certifier(self)
         self.build_s = time.perf_counter() - t0
+
+    def on_field(self, bounds) -> "TFM":
+        """This TFM (the same built solver) validating positions against another field's rectangle."""
+        other = copy.copy(self)
+        other.field_bounds = tuple(float(v) for v in bounds)
+        return other
 
     # ----- construction -------------------------------------------------------------------------------------
     def _build(self):

@@ -317,10 +317,10 @@ def main(argv: list[str] | None = None) -> int:
     rc = run_config(args)
     P.keys.worker(rc.bus.run, args.id)  # validate names before building anything
 
-    from feasibility_workers.tfm import TFM
+    from feasibility_workers.tfm import TFM, field_bounds
 
     env = rc.env()  # the robot and TFM settings the run's actors use for their stages before the NLP
-    tfm = TFM(env.robot, env.tfm, mode=args.mode)
+    tfm = TFM(env.robot, env.tfm, mode=args.mode, field_bounds=field_bounds(env.terrain))
     with open_session(rc.bus.endpoint, path=args.config) as bus:
         worker = Worker(bus, rc.bus.run, args.id, tfm=tfm, queue_size=rc.bus.worker_queue,
                         metrics_period=rc.bus.metrics_period)

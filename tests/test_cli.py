@@ -89,3 +89,42 @@ def test_env_switches_reach_the_environment_and_bad_ones_are_refused():
                      ("env.robot.hip_yaw=0", "not a scalar")):
         with pytest.raises(SystemExit, match=why):
             _parse(["--set", bad])
+
+
+def test_terrain_switches_reach_the_fields_and_bad_ones_are_refused():
+    """`--set env.terrain.FIELD=V` sets any TerrainConfig field of the run's fields (kept in the checkpoint like
+    the other switches); values no field can be made of are refused with the reason."""
+    from common.terrain import make_terrain
+
+    rc = _parse(["--env", "E3", "--set", "env.terrain.field_size=2.4", "env.terrain.stair_height=0.035",
+                 "env.terrain.stair_width=0.1"])
+    env = rc.env()
+    assert (env.terrain.field_size, env.terrain.stair_height, env.terrain.stair_width) == (2.4, 0.035, 0.1)
+    assert rc.env_switches()["terrain.field_size"] == 2.4
+    field = make_terrain("E3", 2400, 0, env.terrain)
+    assert field.bounds == (0.0, 2.4, 0.0, 2.4) and field.piles[:, 2].max() == pytest.approx(0.035 * 23)
+    for bad, why in (("env.terrain.field_size=-1", "field_size"), ("env.terrain.pile_radius=0.02", "overlap"),
+                     ("env.terrain.height_range=nan", "height_range"), ("env.terrain.stairs=3", "no such field"),
+                     ("env.terrain.min_spacing=wide", "not a float")):
+        with pytest.raises(SystemExit, match=why):
+            _parse(["--set", bad])
+
+
+def test_training_presets():
+    """deploy.local / deploy.serial default to the shipped recipe; --preset paper is the literal reading; flags
+    given on the command line win over the preset."""
+    from deploy.local import parse_args
+
+    shipped = parse_args(["--logdir", "/tmp/x"]).rc
+    assert shipped.train.preset == "shipped" and shipped.train.piles == (400, 500, 600)
+    env, ppo = shipped.env(), shipped.ppo()
+    assert (env.robot.box_count, ppo.ppo_epochs, ppo.minibatch_by) == (3, 5, "rows")
+    assert env.reach_projection and env.stall_escape
+    paper = parse_args(["--logdir", "/tmp/x", "--preset", "paper"]).rc
+    env, ppo = paper.env(), paper.ppo()
+    assert paper.train.piles == (600,) and env.robot.box_count == 1 and ppo.ppo_epochs == 10
+    assert not (env.reach_projection or env.stall_escape or env.stance_projection) and env.selector_mapping == "all"
+    mine = parse_args(["--logdir", "/tmp/x", "--piles", "500", "--epochs", "2", "--set", "env.robot.box_count=2"]).rc
+    assert mine.train.piles == (500,) and mine.ppo().ppo_epochs == 2 and mine.env().robot.box_count == 2
+    with pytest.raises(SystemExit):
+        parse_args(["--preset", "fastest"])

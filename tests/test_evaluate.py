@@ -329,3 +329,12 @@ def test_warmstart_scales_the_body_moves_only(tmp_path):
     assert warmstart.main(["--from", src, "--to", str(tmp_path / "run"), "--move-scale", "0.5"]) == 2
     with pytest.raises(SystemExit):
         warmstart.main(["--from", src, "--to", str(tmp_path / "other"), "--move-scale", "0"])
+
+
+def test_policy_alone_runs_the_same_episodes_with_the_repairs_off(checkpoint):
+    """--policy-alone: aggregate.policy_alone is the same episodes under REPAIRS_OFF (nothing repaired there)."""
+    kw = dict(episodes=4, seed=7, feasibility="kinematic", workers=1, max_steps=40, progress=False)
+    both = ev.evaluate(checkpoint, "E2", 300, policy_alone=True, **kw)["aggregate"]
+    alone = ev.evaluate(checkpoint, "E2", 300, switches=dict(ev.REPAIRS_OFF), **kw)["aggregate"]
+    assert both["policy_alone"] == {k: alone[k] for k in ev.ALONE_KEYS}
+    assert alone["repaired"] == 0.0 and alone["relanded"] == 0.0 and both["repaired"] > 0.0

@@ -23,7 +23,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = ["--feasibility", "tfm", "--actors", "1", "--envs-per-actor", "4", "--segment", "16",
          "--frames-per-batch", "64", "--epochs", "1", "--mini-batch", "64", "--max-episode-steps", "20",
          "--set", "policy.init_selector_loc=-1.2", "policy.init_log_std=-1.6", "env.cramped_landing=0.25",
-         "env.robot.box_count=2"]
+         "env.robot.box_count=2", "env.terrain.height_range=0.02", "--final-eval", "0"]
 """Tiny batches; a policy that steps onto the nearest piles, so that many proposals reach the NLP workers."""
 
 LEARNER_TAGS = {"loss/policy", "loss/value", "train/acceptance", "train/episode_reward", "feasibility/ok",
@@ -93,9 +93,10 @@ def gone(pid: int) -> bool:
 
 def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     # --no-actor-certificate: every kinematically valid step travels to the pool (the workers certify it there)
-    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "256", "--no-actor-certificate")
+    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "256", "--no-actor-certificate",
+                   "--final-eval", "2")
     try:
-        code = run.wait(300)
+        code = run.wait(400)
         pids = run.pids()
         assert code == 0, run.output
         assert set(pids) == {"learner", "actor a0", "worker w0", "worker w1"}, run.output
@@ -117,7 +118,11 @@ def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     assert set(summary["steady"]["cpu_s"]) == {"router", "learner", "actor", "worker"}
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert state["counters"]["updates"] == 4 and state["extra"]["counters"]["env_steps"] == 256
-    assert state["extra"]["env"] == {"cramped_landing": 0.25, "robot.box_count": 2}  # the switches it trained under
+    assert state["extra"]["env"] == {"cramped_landing": 0.25, "robot.box_count": 2,  # the switches it trained under
+                                     "terrain.height_range": 0.02}
+    held = summary["held_out"]  # the final policy on a held-out seed, printed beside the paper's row
+    assert held["episodes"] == 2 and held["seed"] == 1 and 0.0 <= held["aggregate"]["ASR"] <= 1.0
+    assert re.search(r"\[local\] held-out ASR \d\.\d\d \(paper 1\.00\)", run.output), run.output[-2000:]
     for w in ("w0", "w1"):  # the workers decide with the actors' robot
         assert "2 kinematic boxes per leg" in (tmp_path / "run" / "logs" / f"worker_{w}.log").read_text()
 

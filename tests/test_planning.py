@@ -138,3 +138,10 @@ def test_start_where_the_legs_share_piles_is_invalid_start(planner):
     assert result.status == "invalid_start" and result.plan is None
     far = planner.plan(make_field(hex_course(), [-2.0, 2.0, -2.0, 2.0]), (1.8, 1.8), (0.3, 0.3), budget_s=2.0)
     assert far.status == "invalid_start"
+
+
+def test_a_field_far_from_the_origin_plans_as_well(planner):
+    shifted = [(x + 7.5, y - 4.0, z + 0.3) for x, y, z in hex_course()]  # a course in another frame
+    result = planner.plan(make_field(shifted, None), (7.75, -3.7), (8.15, -3.7), budget_s=20)
+    assert result.status == "ok", result.reason
+    assert check_plan(load_plan(json.loads(json.dumps(result.plan))))["ok"]
