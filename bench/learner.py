@@ -43,6 +43,8 @@ def main(argv=None) -> dict:
     p.add_argument("--no-dedup", action="store_true",
                    help="encode every frame's field instead of each distinct field once (for comparison)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--profile", action="store_true",
+                   help="also profile one more update (cProfile) and report where its time goes (\"profile\")")
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -96,8 +98,43 @@ def main(argv=None) -> dict:
         "load_avg_1m": round(os.getloadavg()[0], 2),
         "batch_gen_s": round(gen_s, 1),
     }
+    if a.profile:
+        result["profile"] = profile_update(learner, batch)
     print(json.dumps(result), flush=True)
     return result
+
+
+PARTS = {  # share of an update → (file suffix, function) whose cumulative time it is
+    "prepare": ("learner/ppo.py", "_prepare"),
+    "values_and_gae": ("learner/ppo.py", "_values"),
+    "minibatch_gather": ("learner/ppo.py", "_minibatches"),
+    "loss_forward": ("objectives/ppo.py", "forward"),
+    "gat_encoder_forward": ("common/policy.py", "_encode"),
+    "backward": ("torch/_tensor.py", "backward"),
+    "grad_clip": ("torch/nn/utils/clip_grad.py", "clip_grad_norm_"),
+    "optimizer_step": ("torch/optim/optimizer.py", "wrapper"),
+}
+"""Where one PPO update spends its time (cumulative, so gat_encoder_forward is inside values_and_gae and
+loss_forward; backward covers every module's backward pass, which cProfile cannot split)."""
+
+
+def profile_update(learner, batch) -> dict:
+    """Seconds of one update in each of PARTS, from cProfile (its overhead makes the total ~10–30 % longer)."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    learner.update(batch)
+    prof.disable()
+    total = time.perf_counter() - t0
+    stats = pstats.Stats(prof).stats  # (file, line, function) → (calls, primitive, tottime, cumtime, callers)
+    out = {"update_s": round(total, 3)}
+    for part, (suffix, func) in PARTS.items():
+        out[part] = round(max((v[3] for (f, _, fn), v in stats.items() if fn == func and f.endswith(suffix)),
+                              default=0.0), 3)
+    return out
 
 
 if __name__ == "__main__":
