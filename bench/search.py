@@ -40,20 +40,12 @@ def parse_cell(text: str) -> tuple[str, str, int]:
 
 
 def _episode(task) -> dict:
-    import dataclasses
-
-    from actors.mdp import PileMDP
-    from common.config import env_piles
-    from deploy.evaluate import episode_seed
     from deploy.planning import CHECKPOINTS, SHIPPED, Budget, Planner
 
     cell, seed, i, budget = task
     regime, env, piles = parse_cell(cell)
     planner = _CTX.setdefault(regime, Planner(regime))
-    pol = planner.policy(f"{CHECKPOINTS}/{SHIPPED[(regime, env)]}", env)
-    cfg = dataclasses.replace(pol.mdp_cfg, kind=env, **env_piles(piles))
-    mdp, tfm = PileMDP(cfg, robot=pol.robot), planner.tfm(cfg)
-    state = mdp.reset(episode_seed(seed, i))
+    mdp, state, pol, tfm = planner.evaluation_episode(f"{CHECKPOINTS}/{SHIPPED[(regime, env)]}", env, piles, seed, i)
     t0 = time.monotonic()
     alone, _ = planner.walk(mdp, state, pol, tfm, Budget.of(3600.0), search=False)
     det_s, t0 = time.monotonic() - t0, time.monotonic()

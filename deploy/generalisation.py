@@ -54,20 +54,12 @@ _PLANNER: dict = {}
 
 def search_episode(task) -> dict:
     """Planning-time search on one episode the deterministic policy failed: (cell, seed, episode) → row."""
-    import dataclasses
-
-    from actors.mdp import PileMDP
-    from common.config import env_piles, with_switches
-    from deploy.evaluate import episode_seed
     from deploy.planning import Budget, Planner
 
     name, seed, i, budget = task
     _, env, piles, switches = CELLS[name]
     planner = _PLANNER.setdefault("p", Planner())
-    pol = planner.policy(policy_of(env), env)
-    cfg = with_switches(dataclasses.replace(pol.mdp_cfg, kind=env, **env_piles(piles)), switches)
-    mdp, tfm = PileMDP(cfg, robot=pol.robot), planner.tfm(cfg)
-    state = mdp.reset(episode_seed(seed, i))
+    mdp, state, pol, tfm = planner.evaluation_episode(policy_of(env), env, piles, seed, i, switches)
     t0 = time.monotonic()
     _, tried = planner.walk(mdp, state, pol, tfm, Budget.of(budget), search=True, seed=i)
     return {"cell": name, "episode": i, "search": any(r.success for r in tried), "wall_s": time.monotonic() - t0}

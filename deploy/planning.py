@@ -41,6 +41,7 @@ a pool round trip costs about as much as that; planners scale out as processes i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import os
 import time
@@ -130,7 +131,7 @@ class Rollout:
     def success(self) -> bool:
         return bool(self.records and self.records[-1].step.success)
 
-    @property
+    @functools.cached_property
     def plan_records(self) -> list:
         """The records a plan of it holds: all of a successful one, else up to its closest approach (a partial
         plan that walks on past its nearest point to the target only walks away)."""
@@ -275,6 +276,20 @@ class Planner:
         if key not in self._tfms:
             self._tfms[key] = TFM(cfg.robot, cfg.tfm)
         return self._tfms[key].on_field(field_bounds(cfg.terrain) if bounds is None else bounds)
+
+    def evaluation_episode(self, checkpoint: str, env: str, piles: int, seed: int, i: int,
+                           switches: dict | None = None):
+        """(mdp, state, policy, tfm) of deploy.evaluate's episode i of evaluation seed `seed` (the same reset seed,
+        field, start and target) on terrain `env` at Np `piles`, under the checkpoint's MDP switches and then
+        `switches`: for measuring the planner on evaluation episodes (bench.search, deploy.generalisation)."""
+        from actors.mdp import PileMDP
+        from common.config import env_piles
+        from deploy.evaluate import episode_seed
+
+        pol = self.policy(checkpoint, env)
+        cfg = with_switches(dataclasses.replace(pol.mdp_cfg, kind=env, **env_piles(piles)), switches or {})
+        mdp = PileMDP(cfg, robot=pol.robot)
+        return mdp, mdp.reset(episode_seed(seed, i)), pol, self.tfm(cfg)
 
     def warm(self) -> None:
         """Load every policy this planner may choose (a service does it before it says ready)."""
