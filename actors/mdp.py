@@ -66,6 +66,7 @@ class State:
     tripod: int  # c: 0 → legs 1, 3, 5 in stance
     step: int = 0
     rejections: int = 0  # steps since the body last moved: rejected ones (and stalls, EnvConfig.count_stalls)
+    refused: int = 0  # consecutive rejections for the dynamics (EnvConfig.dynamics_backoff)
 
     @property
     def stance_legs(self) -> np.ndarray:
@@ -112,6 +113,8 @@ class PileMDP:
             raise ValueError(f"selector_mapping must be one of {SELECTOR_MAPPINGS}, got {self.cfg.selector_mapping!r}")
         if self.cfg.selector_ranking not in SELECTOR_RANKINGS:
             raise ValueError(f"selector_ranking must be one of {SELECTOR_RANKINGS}, got {self.cfg.selector_ranking!r}")
+        if not 0.0 <= self.cfg.dynamics_backoff < 1.0:
+            raise ValueError(f"dynamics_backoff must be in [0, 1), got {self.cfg.dynamics_backoff!r}")
         self.robot = robot or Hexapod(self.cfg.robot)
         c = self.cfg
         self.scale = np.array([c.max_dcom_xy, c.max_dcom_xy, c.max_dcom_z, c.max_datt, c.max_datt])
@@ -225,6 +228,8 @@ class PileMDP:
         if a.shape != (8,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be 8 finite values, got {action!r}")
         intended = a[:5] * self.scale
+        if self.cfg.dynamics_backoff and state.refused:
+            intended[:3] *= self.cfg.dynamics_backoff ** state.refused
         d = self._stance_move(state, intended) if self.cfg.stance_projection else intended
         terrain, swing = state.episode.terrain, state.swing_legs
         com, euler = state.com + d[:3], state.euler + np.array([d[3], d[4], 0.0])
@@ -385,7 +390,8 @@ class PileMDP:
             nxt = State(state.episode, proposal.com, proposal.euler, feet, 1 - state.tripod, state.step + 1,
                         state.rejections + 1 if stalled else 0)
         else:
-            nxt = replace(state, step=state.step + 1, rejections=state.rejections + 1)
+            refused = state.refused + 1 if reason == Reason.DYNAMICS.value else 0
+            nxt = replace(state, step=state.step + 1, rejections=state.rejections + 1, refused=refused)
         success = self.reached(nxt)
         reward = penalty + self.distance_reward(nxt) + (c.reward_goal if success else 0.0)
         truncated = (not success) and nxt.step >= c.max_steps

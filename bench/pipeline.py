@@ -18,6 +18,10 @@
    local_w2_nocert_steps_s, and ratio_cert_nocert = local_w2_steps_s / local_w2_nocert_steps_s; with
    --no-actor-certificate (the workers certify): local_w2_workercert_steps_s. steps_1m_h: hours for 1M env
    steps at local_w2_steps_s.
+5. deploy.local with 2 workers in `--regime dynamic` (T = 0.12 s, μ = 0.15: friction binds, the refutation and
+   the certificate's path LPs decide most steps): local_w2_dynamic_steps_s, dynamic_over_default_steps_s (its
+   ratio to local_w2_steps_s, the same command otherwise) and dynamic_nlp_share (share of the endpoint-passing
+   training steps that the NLP decided, tfm/stage/nlp over the endpoint-passing share).
 
 Every steps/s is steady-state *training* throughput: env steps trained on between the first and the last PPO
 update divided by the time between them (from TensorBoard event times for serial, from the learner for local),
@@ -129,10 +133,11 @@ def measure_local(a, tmp: str, workers: int, *flags: str, tag: str = "") -> dict
     run_dir = os.path.join(tmp, name)
     valid = [sum(v) for v in zip(*(_values(run_dir, f"feasibility/{r}") for r in ("ok", "dynamics", "time_limit")))]
     nlp, cert = _values(run_dir, "tfm/stage/nlp"), _values(run_dir, "tfm/certified_share")
+    refuted = _values(run_dir, "tfm/stage/refutation")
     return {"steps_s": st["train_steps_s"], "busy_fraction": st["busy_fraction"], "cpu_s": st["cpu_s"],
             "cores": st["cores"], "cpu_share": st["cpu_share"], "wall_s": wall,
             "valid_share": sum(valid) / len(valid), "nlp_share": sum(nlp) / max(len(nlp), 1),
-            "certified_share": sum(cert) / max(len(cert), 1),
+            "certified_share": sum(cert) / max(len(cert), 1), "refuted_share": sum(refuted) / max(len(refuted), 1),
             "dropped_lag": s["learner"].get("dropped_lag"), "other_load_cores": other}
 
 
@@ -158,6 +163,7 @@ def main(argv=None) -> int:
         local = {m: measure_local(a, tmp, m) for m in (1, 2)}
         nocert = measure_local(a, tmp, 2, "--no-certificate", tag="_nocert")
         workercert = measure_local(a, tmp, 2, "--no-actor-certificate", tag="_workercert")
+        dynamic = measure_local(a, tmp, 2, "--regime", "dynamic", tag="_dynamic")
     w1, w2 = local[1], local[2]
     out = {
         "pool_w1_req_s": round(pool[1]["req_s"], 1), "pool_w2_req_s": round(pool[2]["req_s"], 1),
@@ -167,6 +173,10 @@ def main(argv=None) -> int:
         "local_w2_workercert_steps_s": round(workercert["steps_s"], 1),
         "ratio_cert_nocert": round(w2["steps_s"] / nocert["steps_s"], 3),
         "steps_1m_h": round(1e6 / w2["steps_s"] / 3600, 2),
+        "local_w2_dynamic_steps_s": round(dynamic["steps_s"], 1),
+        "dynamic_over_default_steps_s": round(dynamic["steps_s"] / w2["steps_s"], 3),
+        "dynamic_nlp_share": round(dynamic["nlp_share"] / max(dynamic["valid_share"], 1e-9), 4),
+        "dynamic_refuted_share": round(dynamic["refuted_share"] / max(dynamic["valid_share"], 1e-9), 4),
         "nlp_share_nocert": round(nocert["nlp_share"], 3),
         "certified_share_w2": round(w2["certified_share"], 4),
         "valid_share_w2": round(w2["valid_share"], 3),
@@ -193,7 +203,8 @@ def main(argv=None) -> int:
                              "local_w1": round(w1["other_load_cores"], 2),
                              "local_w2": round(w2["other_load_cores"], 2),
                              "local_w2_nocert": round(nocert["other_load_cores"], 2),
-                             "local_w2_workercert": round(workercert["other_load_cores"], 2)},
+                             "local_w2_workercert": round(workercert["other_load_cores"], 2),
+                             "local_w2_dynamic": round(dynamic["other_load_cores"], 2)},
         "settings": {"steps": a.steps, "frames_per_batch": a.frames_per_batch, "actors": a.actors, "envs": a.envs,
                      "env": a.env, "set": a.set, "serial_threads": a.serial_threads,
                      "pool_requests": a.pool_requests, "concurrency": a.concurrency, "pool_rounds": a.pool_rounds},

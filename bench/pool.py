@@ -9,8 +9,9 @@ need the NLP once the certificate runs (`bench.requests.nlp_requests`: hard requ
 decide, each a solve on the worker); `--source recorded` replays what the pile MDP proposes (nearly all
 certified, so it measures the bus more than the solver), `--source synthetic` the flat-ground `make_requests`.
 `--regime dynamic` (common.config.REGIMES) starts the workers in that regime and replays its MDP's proposals:
-`--source nlp` those the actors' stages (refutation, certificate) leave to the pool, `--source recorded` all
-that pass the endpoint check; the summary's `stages` says how the pool decided them.
+`--source nlp` those the actors' stages (refutation, closed-form certificate) leave to the pool, which decides
+them with its path LPs or the NLP, `--source recorded` all that pass the endpoint check; the summary's `stages`
+says how the pool decided them.
 
 The load generator is the router: its `Dispatcher` runs on the router's own session, so a request crosses one
 link each way (generator → worker), as cheap as Zenoh gets. `--via-router` instead gives the generator a client

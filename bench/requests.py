@@ -69,10 +69,10 @@ def record_requests(n: int, seed: int = 0, kinds=("E1", "E2", "E3"), robot: Robo
 
 
 def nlp_requests(n: int, seed: int = 0, robot: RobotConfig | None = None) -> list[TransitionRequest]:
-    """n requests that neither the refutation nor the certificate can decide, i.e. requests that need the NLP
-    (what the worker pool still solves once actors decide the rest). robot None: hard requests of the default
-    robot (`hard_requests`: its MDP's own proposals nearly never need the NLP); a robot (a regime's): its MDP's
-    recorded proposals (`record_requests`) that its TFM's stages before the NLP leave undecided."""
+    """n requests that the actors' stages (`TFM.pre_decide`: refutation, the closed-form certificate profiles)
+    cannot decide, i.e. what the worker pool gets: the path LPs, then the NLP. robot None: hard requests of the
+    default robot (`hard_requests`: its MDP's own proposals nearly never need the pool); a robot (a regime's):
+    its MDP's recorded proposals (`record_requests`) that those stages leave undecided."""
     from feasibility_workers.tfm import TFM
 
     tfm, out, k = TFM(robot), [], 0

@@ -169,6 +169,7 @@ def summarise(rows: list[dict], build_s: float) -> dict:
         "nlp_p95_ms": percentile(nlp_ms[valid], 95),
         "speedup": percentile(nlp_ms[valid], 50) / check_median if valid.any() else float("nan"),
         "nlp_n": int(nlp.sum()),
+        "nlp_share": float(nlp.sum() / max(valid.sum(), 1)),
         "nlp_decided_median_ms": percentile(ms[nlp], 50),
         "nlp_feasible_median_ms": percentile(nlp_ms[valid & nlp_feas], 50),
         "nlp_infeasible_median_ms": percentile(nlp_ms[valid & ~nlp_feas], 50),

@@ -253,6 +253,14 @@ class EnvConfig:
     changes there; 9.5 mm in the dynamic regime, where the search grid's 10 mm spacing made every substituted
     move one the TFM refutes, and a deterministic policy then repeated it until the cap: 14 of 20 E1/600
     episodes of a default-regime policy). False: the grid spans the action scale, as with the kinematic checker."""
+    dynamics_backoff: float = 0.7
+    """Not in the paper (issue 29). After k consecutive rejections for the dynamics (the TFM's refutation or NLP),
+    the body move an action asks for (ΔCoM) is shortened by this factor k times; in [0, 1), 0: off. A rejected
+    step leaves the state unchanged, so a deterministic policy repeats an infeasible move until the cap (the
+    "stuck on dynamics" failures of the dynamic-regime policies at Np 400); shorter moves need less friction.
+    Never fires at the default robot or with the kinematic checker (neither rejects for the dynamics).
+    Validation seed 2, 50 episodes, Np 400, dynamic regime, no retraining, 0 → 0.7: E1 98 → 100 %, E2 84 → 94 %,
+    E3 88 → 90 %, every "stuck on dynamics" episode gone (the rest "wandering": the cap reached while moving)."""
     cramped_landing: float = 0.5
     """Not in the paper (issue 16). When the body covers less than this fraction of the horizontal move the
     action asked for (the stance boxes or the reach repair cut it), the swing feet land as in stall_escape's
@@ -571,6 +579,7 @@ def config_from_dict(cls, d: dict):
 PAPER_MDP = ("env.candidate_metric=euclidean", "env.stance_projection=false", "env.stance_slide=false",
              "env.reach_projection=false", "env.selector_mapping=all", "env.selector_ranking=reached",
              "env.count_stalls=false", "env.stall_escape=false", "env.reach_within_friction=false",
+             "env.dynamics_backoff=0",
              "env.cramped_landing=0")
 """The MDP read literally (EnvConfig: every switch marked "not in the paper" off, eq. (3) over all n_p
 Euclidean-nearest piles)."""

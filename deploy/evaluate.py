@@ -270,9 +270,9 @@ def validate(checkpoint: str, env: str, piles: int, episodes: int, feasibility: 
     return checkpoint, {k: int(v) for k, v in counters.items()}
 
 
-REPAIRS_OFF = {"reach_projection": False, "stall_escape": False, "cramped_landing": 0.0}
-"""The MDP switches that turn its repairs off (the reach repair, the stall escape, cramped landing): what the
-`policy_alone` figure runs under."""
+REPAIRS_OFF = {"reach_projection": False, "stall_escape": False, "cramped_landing": 0.0, "dynamics_backoff": 0.0}
+"""The MDP switches that turn its repairs off (the reach repair, the stall escape, cramped landing, the dynamics
+backoff): what the `policy_alone` figure runs under."""
 ALONE_KEYS = ("ASR", "AES", "AER", "mean_steps", "acceptance", "repaired", "relanded", "outcomes", "stuck_reasons",
               "mean_final_dist_mm")
 

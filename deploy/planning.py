@@ -57,10 +57,10 @@ STATUSES, INVALID = PLAN_STATUSES, PLAN_INVALID
 CHECKPOINTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "checkpoints")
 SHIPPED = {
     ("default", "E1"): "E1_tfm", ("default", "E2"): "E2_tfm", ("default", "E3"): "E3_tfm",
-    ("dynamic", "E1"): "dynamic/E1_tfm", ("dynamic", "E3"): "dynamic/E3_tfm",
+    ("dynamic", "E1"): "dynamic/E1_tfm", ("dynamic", "E2"): "dynamic/E2_tfm", ("dynamic", "E3"): "dynamic/E3_tfm",
 }
-"""(regime, terrain class) → shipped TFM policy under checkpoints/. The dynamic regime has no uneven-terrain
-policy: an uneven field gets the stairs policy there (the choice says so)."""
+"""(regime, terrain class) → shipped TFM policy under checkpoints/. A regime without a policy for a class would
+give its field the stairs policy (the choice says so)."""
 FLAT_SPREAD = 0.002
 """A field whose pile heights span at most this (m) is flat (E1's policy)."""
 LEVEL_GAP = 0.004

@@ -4,12 +4,12 @@ need no solve.
 The NLP (`feasibility_workers.tfm`) asks for states x_1..x_{N−1} and stance forces u_0..u_{N−1} that satisfy its
 constraint rows g (explicit-Euler SRBD defects, stance boxes at the interior nodes, friction pyramids) and the
 bounds f_z ≥ 0. Any point that satisfies them is, by the classification rule, a proof of feasibility; the
-objective plays no part in the verdict. This module builds one candidate point per profile without iterating:
+objective plays no part in the verdict. This module builds one candidate point per profile:
 
-- **CoM and attitude.** Both move along the straight line from start to target with one normalised profile of
-  increments d_1..d_{N−1} (Σ d = 1): r_{k+1} = r_k + d_k Δr, θ_{k+1} = θ_k + d_k Δθ. With v_k = d_k Δr / dt and
-  ω_k = E(θ_k) d_k Δθ / dt the Euler rows r_{k+1} = r_k + dt v_k and θ_{k+1} = θ_k + dt E⁻¹(θ_k) ω_k hold
-  exactly; d_0 = 0 because the start is at rest (r_1 = r_0, θ_1 = θ_0) and v_N = ω_N = 0 because the target is.
+- **CoM and attitude.** A path through nodes r_1..r_{N−1}, θ_1..θ_{N−1} between the request's start and target
+  poses; the velocities are the Euler rows' own, v_k = (r_{k+1} − r_k) / dt and ω_k = E(θ_k) (θ_{k+1} − θ_k) / dt,
+  so the rows r_{k+1} = r_k + dt v_k and θ_{k+1} = θ_k + dt E⁻¹(θ_k) ω_k hold exactly; r_1 = r_0 and θ_1 = θ_0
+  because the start is at rest, and v_N = ω_N = 0 because the target is.
 - **Net wrench per interval.** The velocity rows then fix the force sum m (v_{k+1} − v_k)/dt + m g and the
   angular-velocity rows the body torque I (ω_{k+1} − ω_k)/dt + ω_k × I ω_k; rotated to the world frame, that is
   the torque Σ (p_i − r_k) × f_i the three stance feet must produce.
@@ -23,15 +23,26 @@ lbg/ubg/lbz/ubz and `check_tol`). A point that passes is a witness and the trans
 proves nothing and the NLP decides as before. So the certificate can turn a solve into a fast "feasible", never
 into "infeasible".
 
-Profiles, tried in order: a sine velocity profile (smooth, zero at both ends), a
-triangular one (the lowest peak acceleration for a given displacement among the profiles that start and end at
-rest, 4 Δr / T² against the sine's π²/2 Δr / T²), which matters when friction is what binds, and a hop: one push
-in the first interval, a coast at constant horizontal velocity while the body rises and falls on reduced support,
-one brake in the last interval. Pushing harder on the ground buys friction, so the hop reaches moves up to 0.45
-μ g T² (N = 10) where the triangle stops at 0.25 μ g T²: nearly the refutation stage's bound
-(feasibility_workers/refutation.py), so with friction binding few requests are left between the two stages. Its
-depth (how much of the weight the coast leaves unsupported) is the least the move needs (`hop_depth`), and the
-stance boxes along the hop are tested like every other row.
+Profiles (`PROFILES`), tried in order. The first three move both along the straight line with one normalised
+profile of increments (r_{k+1} = r_k + d_k Δr, θ likewise; Σ d = 1, d_0 = 0) and need no iteration: a sine
+velocity profile (smooth, zero at both ends), a triangular one (the lowest peak acceleration for a given
+displacement among the profiles that start and end at rest, 4 Δr / T² against the sine's π²/2 Δr / T²), which
+matters when friction is what binds, and a hop: one push in the first interval, a coast at constant horizontal
+velocity while the body rises and falls on reduced support, one brake in the last interval. Pushing harder on
+the ground buys friction, so the hop reaches moves up to 0.45 μ g T² (N = 10) where the triangle stops at
+0.25 μ g T²: nearly the refutation stage's bound (feasibility_workers/refutation.py). Its depth (how much of the
+weight the coast leaves unsupported) is the least the move needs (`hop_depth`).
+
+Where friction binds, the hop's rise is what the stance boxes stop (their vertical half-size is ~19 mm): in the
+dynamic regime the NLP decided 15–27 % of the training steps, ~85 % of them feasible, with moves at 0.45–0.98 of
+the friction bound. The last two profiles find such paths with a small LP (`Certifier._path_lp`, HiGHS): "path"
+chooses the CoM nodes (each axis its own timing, any lift) that maximise the net force's friction margin under the
+stance boxes, with the attitude on the sine profile (so the boxes are linear in the nodes); "tilt" chooses the
+attitude nodes as well, with the boxes linearised in the attitude about the previous iterate (two iterations) and
+the attitude's acceleration limited by the support, as the NLP's solutions tilt the body to keep the feet in their
+boxes during the rise. Either way the forces are then distributed over the feet as above and every row is tested
+exactly, so a linearisation error can cost a witness, never a verdict. On the regime's recorded proposals they
+leave ~5 % of the endpoint-passing requests to the NLP, ~60 % of them infeasible (tests/test_certificate.py).
 """
 
 from __future__ import annotations
@@ -41,7 +52,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from feasibility_workers.tfm import euler_rate_matrix, rotation
+from feasibility_workers.tfm import CLOSED_FORM, euler_rate_matrix, rotation
 
 N_ROWS = 15
 """Pyramid rows per interval: 4 friction rows and u_z ≥ 0 for each of the three stance feet."""
@@ -57,6 +68,9 @@ def profiles(n: int) -> dict[str, np.ndarray]:
             (("sine", sine), ("triangle", tri), ("hop", coast))}
 
 
+PROFILES = CLOSED_FORM + ("path", "tilt")
+"""The witness candidates, in the order they are tried (module docstring)."""
+
 HOP_MARGIN = 1.1
 """The hop pushes this much harder than the move's horizontal push strictly needs (room for the torques)."""
 
@@ -70,6 +84,36 @@ def hop_depth(request, mu: float, n: int, gravity: float) -> float:
     move = np.abs(np.asarray(request.com1, float)[:2] - np.asarray(request.com0, float)[:2]).max()
     need = HOP_MARGIN * move / ((n - 1) * dt * dt * max(mu, 1e-9) * gravity)  # S_0 needed
     return float(np.clip((need - 1.0) * 2.0 / (n - 2), 0.0, 1.0))
+
+
+def hop_heights(depth: float, n: int, dt: float, gravity: float) -> np.ndarray:
+    """Height offsets (N − 1,) of the hop at the interior nodes: the vertical velocity the push starts,
+    depth · (N − 2) g dt / 2, which the coast's missing support (depth · m g) undoes at depth · g per second;
+    it sums to zero, so the offset is zero at both ends."""
+    up = np.zeros(n)
+    up[1:] = depth * gravity * dt * ((n - 2) / 2 - np.arange(n - 1))
+    return dt * np.cumsum(up)[:-1]
+
+
+NET_ROUND_OFF = 1e-9
+"""Slack (units of m g) of the net-force pyramid test before the force LP, so that round-off never skips an LP."""
+PATH_SUPPORT = 0.02
+"""Least net vertical force (units of m g) the path LP leaves in every interval, so that the stance feet can
+always produce the attitude path's torques (a body in free fall has none)."""
+PATH_TURN = 120.0
+"""Largest angular acceleration (rad/s², per axis of the Euler angles) the path LP gives the body per unit of net
+vertical force (m g): the torque the stance feet can produce grows with their load."""
+PATH_BOX_MARGIN = 1e-3
+"""Room the path LP leaves to the stance boxes (box-normalised units) for the error of their linearisation in
+the attitude."""
+PATH_TILT_COST = 1e-4
+"""Cost of the attitude's second differences against the friction margin in the tilted path's objective."""
+PATH_ITERATIONS = 2
+"""LP solves per request, each with the boxes linearised about the previous solution (the first: the sine path)."""
+PATH_ROOM = 0.05
+"""How far (m, rad) a path node may leave the box spanned by the start and the target, beyond the move itself."""
+_DTH = 1e-6
+"""Step (rad) of the central differences of R(θ)ᵀ."""
 
 
 @dataclass
@@ -101,54 +145,36 @@ class Certifier:
         self.tfm = tfm
         self.n = tfm.cfg.n_intervals
         self.profiles = profiles(self.n)
-        lbg, ubg, lbz, _ = tfm.bounds
-        self._fric = slice(len(lbg) - 12 * self.n, len(lbg))  # the friction rows come last in g
+        self._fric = slice(len(tfm.bounds[0]) - 12 * self.n, len(tfm.bounds[0]))  # the friction rows come last in g
         self._fn = self._build()
-        self._p = np.zeros(tfm.layout.np)
-        self._d = np.zeros(self.n)
-        self._s = np.zeros(1)
+        self._p, self._q, self._a = np.zeros(tfm.layout.np), np.zeros(3 * (self.n - 1)), np.zeros(3 * (self.n - 1))
         self._z = np.zeros(tfm.layout.nz)
         self._viol, self._slack = np.zeros(1), np.zeros(1)
         self._buf, self._eval = self._fn.buffer()
-        for i, a in enumerate((self._p, self._d, self._s)):
+        for i, a in enumerate((self._p, self._q, self._a)):
             self._buf.set_arg(i, memoryview(a))
         for i, a in enumerate((self._z, self._viol, self._slack)):
             self._buf.set_res(i, memoryview(a))
-        self._lp = None  # built on first use
+        self._lp, self._path = {}, None  # built on first use (the force LPs: one per number of intervals)
 
     def _build(self) -> ca.Function:
-        """(p, d, s) → (z, violation, slack): the candidate of profile d (N,) with hop depth s (0: none) for
-        parameters p, the largest violation of any NLP row or bound there, and the smallest slack of the
-        inequality rows and bounds."""
+        """(p, q, a) → (z, violation, slack): the candidate whose CoM passes through r_0 + q_k and whose attitude
+        passes through θ_0 + a_k at the interior nodes k = 1..N−1 (q, a: (N − 1) × 3, row-major), for parameters
+        p; the largest violation of any NLP row or bound there, and the smallest slack of the inequality rows and
+        bounds. The velocities are the Euler rows' (v_k = (r_{k+1} − r_k) / dt, ω_k = E(θ_k) (θ_{k+1} − θ_k) / dt,
+        v_N = ω_N = 0), so the state rows hold exactly and q_1 = a_1 = 0 (the start is at rest)."""
         tfm, n = self.tfm, self.n
         cfg, L = tfm.robot.cfg, tfm.layout
         p = ca.SX.sym("p", L.np)
-        d = ca.SX.sym("d", n)
-        s = ca.SX.sym("s")
+        q, a = ca.SX.sym("q", 3 * (n - 1)), ca.SX.sym("a", 3 * (n - 1))
         x0, xT, T = p[L.p_x0], p[L.p_xT], p[L.p_T]
         feet = [p[L.p_feet][3 * i : 3 * i + 3] for i in range(3)]
         dt = T / n
         mg, inertia = cfg.mass * cfg.gravity, ca.DM(cfg.inertia)
-        dr, dth = xT[0:3] - x0[0:3], xT[6:9] - x0[6:9]
-        # nodes k = 0..N along the straight line; increment d_k leaves node k (d_N = 0: the target is at rest)
-        c, r, th = 0, [], []
-        for k in range(n + 1):
-            r.append(x0[0:3] + c * dr if k < n else xT[0:3])
-            th.append(x0[6:9] + c * dth if k < n else xT[6:9])
-            if k < n:
-                c = c + d[k]
-        dk = [d[k] for k in range(n)] + [0]
-        # the hop: a vertical velocity offset that the push starts, the coast's missing support s m g undoes at
-        # g s per second, and the brake stops; it sums to zero, so the height offset h is zero at both ends
-        up = [0.0, s * (n - 2) * cfg.gravity * dt / 2] + [0.0] * (n - 1)
-        for k in range(2, n):
-            up[k] = up[k - 1] - s * cfg.gravity * dt
-        h = [0.0]
-        for k in range(n):
-            h.append(h[k] + dt * up[k])
-        r = [r[k] + ca.vertcat(0, 0, h[k]) if 0 < k < n else r[k] for k in range(n + 1)]
-        v = [dk[k] * dr / dt + ca.vertcat(0, 0, up[k]) for k in range(n + 1)]
-        w = [euler_rate_matrix(th[k], ca) @ (dk[k] * dth) / dt for k in range(n + 1)]
+        r = [x0[0:3]] + [x0[0:3] + q[3 * k : 3 * k + 3] for k in range(n - 1)] + [xT[0:3]]
+        th = [x0[6:9]] + [x0[6:9] + a[3 * k : 3 * k + 3] for k in range(n - 1)] + [xT[6:9]]
+        v = [(r[k + 1] - r[k]) / dt for k in range(n)] + [ca.DM.zeros(3)]
+        w = [euler_rate_matrix(th[k], ca) @ (th[k + 1] - th[k]) / dt for k in range(n)] + [ca.DM.zeros(3)]
         states = [ca.vertcat(r[k], v[k], th[k], w[k]) for k in range(1, n)]
         forces = []
         for k in range(n):
@@ -164,33 +190,53 @@ class Certifier:
         ineq = lbg < ubg
         hi, lo = np.isfinite(ubg) & ineq, np.isfinite(lbg) & ineq
         slack = [ubg[hi] - g[_idx(hi)], g[_idx(lo)] - lbg[lo], z[_idx(np.isfinite(lbz))] - lbz[np.isfinite(lbz)]]
-        return ca.Function("certificate", [p, d, s], [z, ca.mmax(ca.vertcat(*over)), ca.mmin(ca.vertcat(*slack))])
+        return ca.Function("certificate", [p, q, a], [z, ca.mmax(ca.vertcat(*over)), ca.mmin(ca.vertcat(*slack))])
+
+    def _set_path(self, request, mu: float, profile: str) -> bool:
+        """Load the path of one profile into the buffers (p must be loaded); False if the profile has none here
+        (a hop for a move that needs none, a path LP without a solution)."""
+        if profile in ("path", "tilt"):
+            nodes = self._path_lp(request, mu, tilt=profile == "tilt")
+            if nodes is None:
+                return False
+            self._q[:], self._a[:] = nodes[0].ravel(), nodes[1].ravel()
+            return True
+        sigma = np.cumsum(self.profiles[profile])[:-1, None]  # progress at the interior nodes 1..N−1
+        q = sigma * (np.asarray(request.com1, float) - np.asarray(request.com0, float))
+        self._a[:] = (sigma * (np.asarray(request.euler1, float) - np.asarray(request.euler0, float))).ravel()
+        if profile == "hop":
+            cfg = self.tfm.robot.cfg
+            depth = hop_depth(request, mu, self.n, cfg.gravity)
+            q[:, 2] += hop_heights(depth, self.n, float(request.duration) / self.n, cfg.gravity)
+            if depth == 0.0:
+                return False  # a move this short needs no hop: the triangle was the better try
+        self._q[:] = q.ravel()
+        return True
 
     def candidate(self, request, mu: float, profile: str = "sine") -> np.ndarray:
-        """The candidate point of one profile (`profiles`) for a request, untested and without the LP: the straight
-        line with that profile and the least-norm forces, as a decision vector in the NLP's layout
-        (`TFM.unpack` splits it). It may leave the friction pyramids, pull on the ground or, for a request that
-        only passed the kinematic check, violate any inequality row; the dynamics rows hold to round-off (not
-        finite for collinear stance feet). For plans that need a motion without a verdict (deploy.export)."""
-        if profile not in self.profiles:
-            raise ValueError(f"profile must be one of {sorted(self.profiles)}, got {profile!r}")
+        """The candidate point of one profile (`PROFILES`) for a request, untested and without the force LP: the
+        profile's path and the least-norm forces, as a decision vector in the NLP's layout (`TFM.unpack` splits
+        it). It may leave the friction pyramids, pull on the ground or, for a request that only passed the
+        kinematic check, violate any inequality row; the dynamics rows hold to round-off (not finite for
+        collinear stance feet). For plans that need a motion without a verdict (deploy.export). A "path" without
+        a solution falls back to the sine."""
+        if profile not in PROFILES:
+            raise ValueError(f"profile must be one of {list(PROFILES)}, got {profile!r}")
         self._p[:] = self.tfm.parameters(request, mu)
-        self._d[:] = self.profiles[profile]
-        self._s[0] = hop_depth(request, mu, self.n, self.tfm.robot.cfg.gravity) if profile == "hop" else 0.0
+        if not self._set_path(request, mu, profile):
+            self._set_path(request, mu, "sine")
         self._eval()
         return self._z.copy()
 
     # ----- the test -----------------------------------------------------------------------------------------
-    def witness(self, request, mu: float) -> Witness | None:
-        """The first candidate that satisfies every NLP row within check_tol, or None."""
-        tfm = self.tfm
-        tol = tfm.cfg.check_tol
-        self._p[:] = tfm.parameters(request, mu)
-        for name, d in self.profiles.items():
-            self._d[:] = d
-            self._s[0] = hop_depth(request, mu, self.n, tfm.robot.cfg.gravity) if name == "hop" else 0.0
-            if name == "hop" and self._s[0] == 0.0:
-                continue  # a move this short needs no hop: the triangle was the better try
+    def witness(self, request, mu: float, profiles: tuple[str, ...] | None = None) -> Witness | None:
+        """The first candidate of `profiles` (default `PROFILES`, in that order) that satisfies every NLP row
+        within check_tol, or None."""
+        tol = self.tfm.cfg.check_tol
+        self._p[:] = self.tfm.parameters(request, mu)
+        for name in profiles or PROFILES:
+            if not self._set_path(request, mu, name):
+                continue
             self._eval()
             violation, slack = float(self._viol[0]), float(self._slack[0])
             z, used_lp = self._z.copy(), False
@@ -225,35 +271,144 @@ class Certifier:
         return bool(np.all(np.isfinite(z)) and np.all(g[other] <= ubg[other] + tol)
                     and np.all(g[other] >= lbg[other] - tol))
 
+    def _path_lp(self, request, mu: float, tilt: bool) -> tuple[np.ndarray, np.ndarray] | None:
+        """The "path" profile: interior CoM and attitude nodes (each (N − 1, 3), relative to the start pose) chosen
+        by a small LP, or None where it finds no path with a non-negative friction margin.
+
+        The LP keeps the net force's rows exact and linearises only the stance boxes in the attitude: its free
+        variables are the nodes 2..N−1 (node 1 is the start, at rest) of the CoM r and attitude θ, and t. The net
+        force follows from the Euler rows, U_k = (r_{k+2} − 2 r_{k+1} + r_k) / (g dt²) + e_z (r_{N+1} = r_N: the
+        target is at rest); it maximises t ≤ μ U_z,k − |U_x,k|, μ U_z,k − |U_y,k| (the friction pyramid of the
+        net force: necessary for the feet's), keeps U_z,k ≥ PATH_SUPPORT, limits the attitude's second
+        differences to PATH_TURN · U_z,k dt² (the feet can only turn a supported body) and keeps the stance boxes,
+        linearised about the previous iterate, PATH_BOX_MARGIN inside; PATH_ITERATIONS re-linearisations. The
+        witness test then checks every row exactly (the feet's forces by the null-space LP), so the
+        linearisation can cost a witness, never a verdict."""
+        n, p, L = self.n, self._p, self.tfm.layout
+        m = n - 2
+        nx = 6 * m + 1 + 3 * n  # nodes, t, and |θ''| per interval and axis (the tilt's cost)
+        g, dt = self.tfm.robot.cfg.gravity, float(request.duration) / n
+        x0, xT = p[L.p_x0], p[L.p_xT]
+        move = np.concatenate([xT[0:3] - x0[0:3], xT[6:9] - x0[6:9]])  # (6,) CoM, then attitude
+        # node offsets from the start, per coordinate c (x, y, z, roll, pitch, yaw): off0[:, c] + sel[c] @ x
+        sel = np.zeros((6, n + 1, nx))
+        for c in range(6):
+            sel[c, 2:n, c * m : (c + 1) * m] = np.eye(m)
+        off0 = np.zeros((n + 1, 6))
+        off0[n] = move
+        D = np.zeros((n, n + 1))  # second differences of the nodes over g dt²: the net force minus e_z
+        for k in range(n - 1):
+            D[k, k : k + 3] = (1.0, -2.0, 1.0)
+        D[n - 1, n - 1 : n + 1] = (1.0, -1.0)
+        D /= g * dt * dt
+        acc, acc0 = [D @ sel[c] for c in range(6)], D @ off0
+        tcol, ti = np.zeros(nx), 6 * m
+        tcol[ti] = 1.0
+        rows, lo, hi = [], [], []
+        uz, uz0 = acc[2], 1.0 + acc0[:, 2]  # U_z = uz0 + uz @ x
+        for c in (0, 1):  # ± U_c − μ U_z + t ≤ 0
+            for sign in (1.0, -1.0):
+                rows.append(sign * acc[c] - mu * uz + tcol)
+                lo.append(np.full(n, -np.inf))
+                hi.append(mu * uz0 - sign * acc0[:, c])
+        rows.append(uz)  # U_z ≥ PATH_SUPPORT
+        lo.append(PATH_SUPPORT - uz0)
+        hi.append(np.full(n, np.inf))
+        turn = PATH_TURN / g
+        for j, c in enumerate((3, 4, 5)):  # ± θ''_c − PATH_TURN U_z ≤ 0 and ± θ''_c ≤ s_c
+            epi = np.zeros((n, nx))
+            epi[:, ti + 1 + j * n : ti + 1 + (j + 1) * n] = np.eye(n)
+            for sign in (1.0, -1.0):
+                rows += [sign * acc[c] - turn * uz, sign * acc[c] - epi]
+                lo += [np.full(n, -np.inf)] * 2
+                hi += [turn * uz0 - sign * acc0[:, c], -sign * acc0[:, c]]
+        fixed = (np.vstack(rows), np.concatenate(lo), np.concatenate(hi))
+        feet = p[L.p_feet].reshape(3, 3)
+        centers, halves = p[L.p_centers].reshape(3, 3), p[L.p_halves].reshape(3, 3)
+        rots = p[L.p_rots].reshape(3, 3, 3)
+        sigma = np.concatenate([[0.0], np.cumsum(self.profiles["sine"])])[:, None]
+        nodes = sigma * move  # (N + 1, 6): the first linearisation point, the sine profile
+        lbx = np.concatenate([np.repeat(np.minimum(move, 0.0) - np.abs(move) - PATH_ROOM, m), [-np.inf],
+                              np.zeros(3 * n)])
+        ubx = np.concatenate([np.repeat(np.maximum(move, 0.0) + np.abs(move) + PATH_ROOM, m), [1.0],
+                              np.full(3 * n, np.inf)])
+        if not tilt:  # the attitude follows the sine profile: the boxes are linear in the CoM nodes, no iteration
+            lbx[3 * m : 6 * m] = ubx[3 * m : 6 * m] = nodes[2:n, 3:6].T.ravel()
+        cost = -tcol
+        cost[ti + 1 :] = PATH_TILT_COST
+        for _ in range(PATH_ITERATIONS if tilt else 1):
+            rows, lo, hi = [fixed[0]], [fixed[1]], [fixed[2]]
+            th_bar = x0[6:9] + nodes[2:n, 3:6]  # (N − 2, 3), the linearisation point's attitudes
+            steps = np.concatenate([np.zeros((1, 3)), _DTH * np.eye(3), -_DTH * np.eye(3)])  # (7, 3)
+            r_ts = rotation(th_bar[None] + steps[:, None]).transpose(0, 1, 3, 2)  # (7, N − 2, 3, 3): R(θ̄ ± h)ᵀ
+            d_rts = (r_ts[1:4] - r_ts[4:7]) / (2 * _DTH)  # (3, N − 2, 3, 3): ∂Rᵀ/∂θ_c
+            # box rows b(r, θ) ≈ b̄ − M̄ (r − r̄) + Σ_c ∂M/∂θ_c (p − r̄) (θ_c − θ̄_c), within ±(1 − margin)
+            for k in range(2, n):
+                r_bar, r_t, d_rt = x0[0:3] + nodes[k, 0:3], r_ts[0, k - 2], d_rts[:, k - 2]
+                pos = sel[0:3, k, :]  # (3, nx): r_k − r_0 = off0 + pos @ x
+                att = sel[3:6, k, :]
+                for i in range(3):
+                    scale = rots[i] / halves[i][:, None]
+                    rel = feet[i] - r_bar
+                    b_bar = scale @ (r_t @ rel - centers[i])
+                    jac_att = np.stack([scale @ (d @ rel) for d in d_rt], axis=1)  # (3, 3) ∂b/∂θ
+                    jac_pos = -scale @ r_t
+                    row = jac_pos @ pos + jac_att @ att
+                    const = b_bar - jac_pos @ nodes[k, 0:3] - jac_att @ nodes[k, 3:6]
+                    rows.append(row)
+                    lo.append(-1.0 + PATH_BOX_MARGIN - const)
+                    hi.append(1.0 - PATH_BOX_MARGIN - const)
+            a_mat = np.vstack(rows)
+            if self._path is None:
+                self._path = ca.conic("certificate_path", "highs", {"a": ca.Sparsity.dense(*a_mat.shape)},
+                                      {"highs": {"output_flag": False}, "error_on_fail": False})
+            sol = self._path(g=cost, a=a_mat, lba=np.concatenate(lo), uba=np.concatenate(hi), lbx=lbx, ubx=ubx)
+            x = np.asarray(sol["x"]).ravel()
+            if not (self._path.stats()["success"] and np.all(np.isfinite(x)) and x[ti] >= 0.0):
+                return None
+            nodes = off0 + np.stack([sel[c] @ x for c in range(6)], axis=1)
+        return nodes[1:n, 0:3], nodes[1:n, 3:6]
+
     def _fix_forces(self, request, z: np.ndarray, mu: float) -> np.ndarray | None:
-        """z with the forces of every interval that leaves a pyramid replaced by the null-space LP's."""
+        """z with the forces of every interval that leaves a pyramid replaced by the null-space LP's, or None. An
+        interval whose net force leaves the pyramid (μ U_z < |U_x| or |U_y|, or U_z < 0) has no such forces
+        (the feet's pyramids sum to the net force's), so none is then tried."""
         L, n = self.tfm.layout, self.n
         xs, us = self.tfm.unpack(z, request)
         u = us.reshape(n, 9).copy()
-        a = _wrench_matrix(np.asarray(request.stance_feet, float), xs[:-1, 0:3])
-        for k in np.flatnonzero(_pyramid_margin(u, mu).min(axis=1) < 0.0):
-            fixed = self._lp_fix(a[k], u[k], mu)
-            if fixed is None:
-                return None
-            u[k] = fixed
+        net = u.reshape(n, 3, 3).sum(axis=1)
+        net_margin = np.minimum(mu * net[:, 2] - np.abs(net[:, :2]).max(axis=1), net[:, 2])
+        bad = np.flatnonzero(_pyramid_margin(u, mu).min(axis=1) < 0.0)
+        if net_margin.min() < -NET_ROUND_OFF or not len(bad):
+            return None
+        fixed = self._lp_fix(_wrench_matrix(np.asarray(request.stance_feet, float), xs[bad, 0:3]), u[bad], mu)
+        if fixed is None:
+            return None
+        u[bad] = fixed
         return np.concatenate([L.states(z), u.ravel()])
 
     def _lp_fix(self, a: np.ndarray, u0: np.ndarray, mu: float) -> np.ndarray | None:
-        """u0 + N y maximising the worst pyramid margin t (LP in y ∈ R³, t), or None if that is still < 0."""
-        _, _, vt = np.linalg.svd(a)
-        null = vt[6:].T  # (9, 3) orthonormal basis of A's null space
+        """u0 + N y per interval (a: (K, 6, 9) wrench matrices, u0: (K, 9) forces, N: each null-space basis)
+        maximising the worst pyramid margin t over all K (one LP in y ∈ R^{3K}, t), or None if it is still < 0."""
+        k = len(u0)
+        null = np.linalg.svd(a)[2][:, 6:].transpose(0, 2, 1)  # (K, 9, 3) orthonormal bases of the null spaces
         m = _pyramid_rows(mu)  # margins = m @ u
         # maximise t  s.t.  m (u0 + null y) − t ≥ 0, |y| ≤ 10 (scaled forces never need more than a few m g)
-        lhs = np.hstack([m @ null, -np.ones((N_ROWS, 1))])
-        if self._lp is None:
-            self._lp = ca.conic("certificate_lp", "highs", {"a": ca.Sparsity.dense(N_ROWS, 4)},
-                                {"highs": {"output_flag": False}, "error_on_fail": False})
-        sol = self._lp(g=np.array([0, 0, 0, -1.0]), a=lhs, lba=-m @ u0, uba=np.inf,
-                       lbx=[-10, -10, -10, -np.inf], ubx=[10, 10, 10, 1.0])
+        lhs = np.zeros((N_ROWS * k, 3 * k + 1))
+        for j in range(k):
+            lhs[N_ROWS * j : N_ROWS * (j + 1), 3 * j : 3 * j + 3] = m @ null[j]
+        lhs[:, -1] = -1.0
+        if k not in self._lp:
+            self._lp[k] = ca.conic(f"certificate_lp{k}", "highs", {"a": ca.Sparsity.dense(*lhs.shape)},
+                                   {"highs": {"output_flag": False}, "error_on_fail": False})
+        cost = np.zeros(3 * k + 1)
+        cost[-1] = -1.0
+        sol = self._lp[k](g=cost, a=lhs, lba=-(u0 @ m.T).ravel(), uba=np.inf,
+                          lbx=np.r_[np.full(3 * k, -10.0), -np.inf], ubx=np.r_[np.full(3 * k, 10.0), 1.0])
         y = np.asarray(sol["x"]).ravel()
         if not np.all(np.isfinite(y)):
             return None
-        u = u0 + null @ y[:3]
+        u = u0 + np.einsum("kab,kb->ka", null, y[:-1].reshape(k, 3))
         return u if _pyramid_margin(u, mu).min() >= 0.0 else None
 
 

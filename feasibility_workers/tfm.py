@@ -37,6 +37,10 @@ from common.robot import TRIPODS, Hexapod, rotation_rows
 from common.transition import ARRAY_SHAPES, FeasibilityResult, Reason, Stage, TransitionRequest
 from feasibility_workers.refutation import refute
 
+CLOSED_FORM = ("sine", "triangle", "hop")
+"""The certificate profiles built without an LP over the path (feasibility_workers.certificate.PROFILES): what
+`TFM.pre_decide` tries, so that actors stay cheap and the path LPs run on the pool."""
+
 NX = 12
 """State x = (r (3), v (3), θ = (roll, pitch, yaw) (3), ω body-frame angular velocity (3))."""
 NU = 9
@@ -458,15 +462,16 @@ class TFM:
         pre.solve_time = time.perf_counter() - t0
         return pre
 
-    def pre_decide(self, request: TransitionRequest, certify: bool = True, mu: float | None = None
-                   ) -> FeasibilityResult | None:
+    def pre_decide(self, request: TransitionRequest, certify: bool = True, mu: float | None = None,
+                   profiles: tuple[str, ...] | None = None) -> FeasibilityResult | None:
         """What the stages before the NLP decide: an invalid/endpoint rejection, a refutation, or (with `certify`
-        and the stage on) a certified "feasible"; None when only the NLP can decide. Actors run this before
-        dispatching, so only that rest travels to the pool."""
+        and the stage on) a certified "feasible" from one of `profiles` (default: the closed-form ones,
+        `certificate.CLOSED_FORM`); None when only the path LPs and the NLP can decide. Actors run this before
+        dispatching, so only that rest travels to the pool, whose workers run every profile (`check`)."""
         t0 = time.perf_counter()
         result = self._pre_check(request) or self._refute(request, mu)
         if result is None and certify:
-            result = self._certify(request, mu, False)
+            result = self._certify(request, mu, False, profiles or CLOSED_FORM)
         if result is not None:
             result.solve_time = time.perf_counter() - t0
         return result
@@ -506,16 +511,17 @@ class TFM:
         return None if why is None else FeasibilityResult(False, Reason.DYNAMICS, message=why,
                                                           stage=Stage.REFUTATION)
 
-    def witness(self, request: TransitionRequest, mu: float | None = None):
-        """The certificate stage's `Witness` for a request that passed the pre-check, or None (also when the
-        stage is off). The caller must have run the pre-check: the witness covers the NLP rows only."""
+    def witness(self, request: TransitionRequest, mu: float | None = None, profiles: tuple[str, ...] | None = None):
+        """The certificate stage's `Witness` for a request that passed the pre-check (the first of `profiles`,
+        default all, that gives one), or None (also when the stage is off). The caller must have run the
+        pre-check: the witness covers the NLP rows only."""
         if self.certifier is None:
             return None
-        return self.certifier.witness(request, self.robot.cfg.friction if mu is None else mu)
+        return self.certifier.witness(request, self.robot.cfg.friction if mu is None else mu, profiles)
 
-    def _certify(self, request: TransitionRequest, mu: float | None, with_trajectory: bool
-                 ) -> FeasibilityResult | None:
-        w = self.witness(request, mu)
+    def _certify(self, request: TransitionRequest, mu: float | None, with_trajectory: bool,
+                 profiles: tuple[str, ...] | None = None) -> FeasibilityResult | None:
+        w = self.witness(request, mu, profiles)
         if w is None:
             return None
         message = f"certificate ({w.profile}{' + LP' if w.lp else ''}); max violation {w.violation:.2e}"

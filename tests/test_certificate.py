@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import UNCAPPED
 
 from bench.requests import hard_requests, record_requests
-from common.config import TFMConfig
+from common.config import TFMConfig, regime_robot
 from common.robot import TRIPODS, Hexapod
 from common.transition import Reason, Stage, TransitionRequest
 from feasibility_workers.tfm import TFM, endpoint_check
@@ -111,9 +112,45 @@ def test_certificate_first_agrees_with_the_reference_on_every_request(fast, refe
           f"{ {s.value: n for s, n in stages.items()} }; reference solver failures (witness, reference "
           f"infeasible): {solver_failures}")
     assert not disagreements
-    assert stages.get(Stage.NLP, 0) >= 50  # the sets really exercise the NLP behind the certificate
+    assert stages.get(Stage.NLP, 0) >= 25  # the sets exercise the NLP behind the certificate (33 with the path LPs)
     assert stages.get(Stage.REFUTATION, 0) >= 50  # and the refutation stage (short steps, low friction)
     assert stages.get(Stage.CERTIFICATE, 0) >= 2000
+
+
+def test_the_regime_certificate_agrees_with_the_reference_on_every_request():
+    """≥ 2,000 requests the pile MDP proposes in the dynamic regime (T = 0.12 s, μ = 0.15), where friction binds:
+    the fast mode (refutation, the five certificate profiles, then the NLP) and the reference NLP give the same
+    verdict on every one, and the path LP's witnesses ("path", "tilt") are real feasible points of the NLP, which
+    the actors' stages (`TFM.pre_decide`, the closed-form profiles) leave to the pool. These
+    are the profiles that took the regime's NLP share from ~20 % to ~5 % of the endpoint-passing steps. As in
+    test_refutation, the fast NLP may stop at its iteration cap on a feasible request (conservative, never
+    optimistic: TFM's classification rule); those are listed, and must stay rare."""
+    robot = regime_robot("dynamic")
+    fast, ref = TFM(robot, TFMConfig(**UNCAPPED)), TFM(robot, mode="reference")
+    requests = record_requests(2000, seed=21, robot=robot)
+    disagreements, capped, profiles, stages = [], [], {}, {}
+    for i, req in enumerate(requests):
+        res = fast.check(req)
+        stages[res.stage] = stages.get(res.stage, 0) + 1
+        if res.stage is Stage.CERTIFICATE:
+            w = fast.witness(req)
+            profiles[w.profile] = profiles.get(w.profile, 0) + 1
+            if w.profile in ("path", "tilt"):  # a real witness, found on the pool: actors leave it to a worker
+                assert_is_witness(fast, req, w)
+                assert fast.pre_decide(req) is None
+        if res.feasible == ref.check(req).feasible:
+            continue
+        if res.stage is Stage.NLP and not res.feasible and "Maximum_Iterations" in res.message:
+            capped.append(i)
+        else:
+            disagreements.append((i, res.stage.value, res.message))
+    print(f"\ndynamic regime, {len(requests)} requests: stages { {s.value: n for s, n in stages.items()} }, "
+          f"certificate profiles {profiles}, fast NLP at its cap on feasible requests: {capped}")
+    assert not disagreements
+    assert len(capped) <= 5
+    assert profiles.get("path", 0) >= 50 and profiles.get("tilt", 0) >= 30  # the path LP really decides here
+    assert stages.get(Stage.NLP, 0) <= 0.1 * len(requests)  # what is left for the NLP
+    assert stages.get(Stage.REFUTATION, 0) >= 100
 
 
 def _request(robot: Hexapod, com0, com1, duration: float = 0.5) -> TransitionRequest:

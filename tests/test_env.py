@@ -137,6 +137,28 @@ def test_infeasible_step_leaves_state_unchanged(mdp):
     assert n.tripod == s.tripod and n.episode is s.episode and n.step == s.step + 1
 
 
+def test_dynamics_backoff_shortens_a_repeated_move_until_a_step_is_accepted():
+    """EnvConfig.dynamics_backoff: after k consecutive rejections for the dynamics the same action asks for a
+    move 0.7^k as long; a kinematic rejection does not count, an accepted step starts over; 0 turns it off."""
+    mdp = PileMDP(EnvConfig(stance_projection=False, reach_projection=False, stall_escape=False, cramped_landing=0))
+    s = hand_state(mdp)
+    a = np.array([0.2, 0.1, 0.0, 0.0, 0.0, -1, -1, -1])
+    move = lambda m, st: np.linalg.norm(m.propose(st, a).com - st.com)  # noqa: E731
+    full = move(mdp, s)
+    dyn, kin = FeasibilityResult(False, Reason.DYNAMICS), FeasibilityResult(False, Reason.KINEMATIC_END)
+    s1 = mdp.commit(s, mdp.propose(s, a), dyn).state
+    s2 = mdp.commit(s1, mdp.propose(s1, a), dyn).state
+    assert (s1.refused, s2.refused) == (1, 2)
+    np.testing.assert_allclose([move(mdp, s1), move(mdp, s2)], [0.7 * full, 0.49 * full], rtol=1e-9)
+    assert mdp.commit(s2, mdp.propose(s2, a), kin).state.refused == 0
+    assert mdp.commit(s2, mdp.propose(s2, a), ok()).state.refused == 0
+    off = PileMDP(EnvConfig(stance_projection=False, reach_projection=False, stall_escape=False, cramped_landing=0,
+                            dynamics_backoff=0.0))
+    np.testing.assert_allclose(move(off, s2), full, rtol=1e-9)
+    with pytest.raises(ValueError, match="dynamics_backoff"):
+        PileMDP(EnvConfig(dynamics_backoff=1.0))
+
+
 @pytest.mark.parametrize("kind", ["E1", "E2", "E3", "E4"])
 def test_resets_valid(kind):
     """1,000 seeded resets: every initial stance foot inside its box, start and target inside the field."""
