@@ -42,7 +42,7 @@ attitude nodes as well, with the boxes linearised in the attitude about the prev
 the attitude's acceleration limited by the support, as the NLP's solutions tilt the body to keep the feet in their
 boxes during the rise. Either way the forces are then distributed over the feet as above and every row is tested
 exactly, so a linearisation error can cost a witness, never a verdict. On the regime's recorded proposals they
-leave ~5 % of the endpoint-passing requests to the NLP, ~60 % of them infeasible (tests/test_certificate.py).
+leave ~5 % of the endpoint-passing requests to the NLP, about half of them infeasible (tests/test_certificate.py).
 """
 
 from __future__ import annotations

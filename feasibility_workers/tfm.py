@@ -10,7 +10,8 @@ A request is decided in four stages, cheapest first:
    cones allow in one rest-to-rest step; a move beyond it satisfies no point of the NLP, so it is infeasible
    without a solve. Never fires at the default robot; decides most rejections where friction binds.
    The certificate (`feasibility_workers.certificate`, ~0.3 ms): a point of the NLP's own decision vector built in
-   closed form and tested against the NLP's own constraint rows and bounds. If it passes, it is a witness and the
+   closed form (or, where friction binds, by a small LP over the path, a few ms, on the workers) and tested
+   against the NLP's own constraint rows and bounds. If it passes, it is a witness and the
    transition is feasible without a solve; if not, it proves nothing and stage 4 decides.
 4. The NLP: direct multiple shooting of the single-rigid-body dynamics (eqs. 8–10) with explicit Euler over N
    intervals, stance boxes along the horizon (eq. 7), unilateral forces (eq. 11) and linearised friction cones
@@ -466,7 +467,7 @@ class TFM:
                    profiles: tuple[str, ...] | None = None) -> FeasibilityResult | None:
         """What the stages before the NLP decide: an invalid/endpoint rejection, a refutation, or (with `certify`
         and the stage on) a certified "feasible" from one of `profiles` (default: the closed-form ones,
-        `certificate.CLOSED_FORM`); None when only the path LPs and the NLP can decide. Actors run this before
+        `CLOSED_FORM`); None when only the path LPs and the NLP can decide. Actors run this before
         dispatching, so only that rest travels to the pool, whose workers run every profile (`check`)."""
         t0 = time.perf_counter()
         result = self._pre_check(request) or self._refute(request, mu)
