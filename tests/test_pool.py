@@ -361,19 +361,22 @@ def test_recorded_requests_are_what_actors_send(tfm):
 
 
 def test_regime_requests_are_left_to_the_pool():
-    """bench.pool --regime dynamic replays that regime's MDP proposals which the actors' stages before the NLP
-    (refutation, certificate) leave undecided: each has the regime's step duration and costs its TFM a solve."""
+    """bench.pool --regime dynamic replays that regime's MDP proposals which the actors' stages (refutation, the
+    closed-form certificate profiles) leave undecided: each has the regime's step duration, and the pool decides
+    it by a path LP's witness ("path", "tilt") or an NLP solve."""
     from bench.requests import nlp_requests
     from common.config import regime_robot
     from common.transition import Stage
     from feasibility_workers.tfm import TFM
 
     robot = regime_robot("dynamic")
-    reqs = nlp_requests(3, seed=1, robot=robot)
+    reqs = nlp_requests(6, seed=1, robot=robot)
     tfm = TFM(robot)
-    assert len(reqs) == 3 and all(r.duration == robot.step_duration for r in reqs)
+    assert len(reqs) == 6 and all(r.duration == robot.step_duration for r in reqs)
     assert all(tfm.kinematic_check(r).feasible and tfm.pre_decide(r) is None for r in reqs)
-    assert {tfm.check(r).stage for r in reqs} == {Stage.NLP}
+    for r in reqs:
+        stage = tfm.check(r).stage
+        assert stage is Stage.NLP or (stage is Stage.CERTIFICATE and tfm.witness(r).profile in ("path", "tilt"))
 
 
 def test_malformed_and_oversize_queries_do_not_wait_behind_solves(zenoh_hub, run_name, tfm, requests):
