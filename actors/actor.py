@@ -155,6 +155,8 @@ class Actor:
         self.discarded = 0
         """Frames dropped unshipped because the learner they were acted for was replaced."""
         self.steps_at_version = 0
+        self.releases = 0
+        """Times `release` let a throttled actor go on with the weights it held."""
         self.incarnation = int.from_bytes(os.urandom(6), "little")
         self.seq = 0
         self.shipped = 0
@@ -186,6 +188,12 @@ class Actor:
         if version != self.version or new_learner:  # a restarted learner may resume at the version we hold
             self.version, self.steps_at_version = version, self.steps
         return self.version
+
+    def release(self) -> None:
+        """Let a throttled actor take another `frames_ahead` steps with the weights it holds: the learner's next
+        version is overdue (e.g. an actor died and the others' shares cannot fill a batch until it is back)."""
+        self.steps_at_version = self.steps
+        self.releases += 1
 
     @property
     def throttled(self) -> bool:
@@ -224,7 +232,7 @@ class Actor:
 
         t0 = time.perf_counter()
         obs = {k: torch.from_numpy(np.stack([self.envs[i].obs[k] for i in ready])) for k in OBS_KEYS}
-        with torch.no_grad():
+        with torch.inference_mode():
             out = self.policy(TensorDict(obs, batch_size=[len(ready)]))
         self.infer_time += time.perf_counter() - t0
         self.inferences += 1
@@ -347,6 +355,11 @@ def parse_args(argv=None) -> tuple[RunConfig, argparse.Namespace]:
 LATEST_PERIOD = 2.0
 """Seconds an actor stays throttled before it asks the learner's latest weights, and between two asks
 (`WeightsFollower.latest`)."""
+RELEASE_AFTER = 10.0
+"""Seconds an actor stays throttled, with no newer weights, before it takes another `frames_ahead` steps with
+the ones it holds (`Actor.release`): each actor's share of a batch is its part of the learner's pace, so when an
+actor dies the others' shares fall short of a batch until the launcher has restarted it; a PPO update takes
+1–5 s."""
 
 
 def main(argv=None) -> int:
@@ -381,12 +394,15 @@ def main(argv=None) -> int:
         print(f"[actor {aid}] {ac.envs} envs on {env_cfg.kind}/{piles_text(rc.train.piles)}, {env_cfg.feasibility}; "
               f"weights v{actor.version}", flush=True)
         rates, t_metrics, t_asked = _Rates(), time.monotonic(), time.monotonic()
+        t_throttled = t_asked
         while not stop:
             w = weights.newest()  # loaded between inference batches
             if not actor.throttled:
-                t_asked = time.monotonic()
+                t_asked = t_throttled = time.monotonic()
             elif w is None and time.monotonic() - t_asked >= LATEST_PERIOD:  # throttled that long: ask
                 t_asked, w = time.monotonic(), weights.latest()
+            if w is None and actor.throttled and time.monotonic() - t_throttled >= RELEASE_AFTER:
+                actor.release()
             if w is not None and (w.version, w.learner) != (actor.version, actor.learner):
                 try:
                     actor.set_weights(w.state, w.learner)
@@ -423,6 +439,7 @@ def _publish_metrics(bus, run: str, actor: Actor, feas, rates: _Rates, weights: 
                 "inferences": actor.inferences}
     values = {**rates(counters), "env_steps": actor.steps, "version": actor.version, "in_flight": actor.in_flight,
               "pool_pending": feas.pending, "incarnation": actor.incarnation, "discarded_frames": actor.discarded,
+              "throttle_releases": actor.releases,
               **weights.refused.metrics(), **{f"dispatcher_{k}": v for k, v in st.items()}}
     values["infer_share"] = values.pop("infer_time_s")
     try:

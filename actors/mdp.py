@@ -18,7 +18,7 @@ import numpy as np
 from actors.reach import ReachSearch
 from common.config import EnvConfig
 from common.observation import HEIGHT_SCALE, KNN, POSITION_SCALE, REJECTIONS_CAP, REJECTIONS_SCALE
-from common.robot import TRIPODS, Hexapod, euler_to_matrix, plane_attitude
+from common.robot import TRIPODS, Hexapod, abs_max3, euler_to_matrix, plane_attitude, rotation_view
 from common.rollout import BOUNDARY
 from common.terrain import Terrain, make_terrain
 from common.transition import FeasibilityResult, Reason, TransitionRequest
@@ -235,13 +235,13 @@ class PileMDP:
         com, euler = state.com + d[:3], state.euler + np.array([d[3], d[4], 0.0])
         if not terrain.contains(com):
             return Proposal(None, com, euler, np.full(3, -1))
-        cands, inside = self._candidates_inside(terrain, swing, com, euler)
+        cands, inside, ranked = self._candidates_ranked(terrain, swing, com, euler)
         repaired = None
         if self.cfg.reach_projection and not inside.any(axis=1).all():
             repaired = self.reach.repair(terrain, state, d)
             if repaired is not None:
                 com, euler = state.com + repaired[:3], state.euler + np.array([repaired[3], repaired[4], 0.0])
-                cands, inside = self._candidates_inside(terrain, swing, com, euler)
+                cands, inside, ranked = self._candidates_ranked(terrain, swing, com, euler)
         moved = com - state.com
         stalled = self.cfg.stall_escape and np.linalg.norm(moved) < STALL_MOVE <= np.linalg.norm(intended[:3])
         if stalled:  # asked to move, boxed in: the nearest searched move that shifts the body, if any
@@ -249,10 +249,10 @@ class PileMDP:
             if escaped is not None:
                 repaired = escaped
                 com, euler = state.com + escaped[:3], state.euler + np.array([escaped[3], escaped[4], 0.0])
-                cands, inside = self._candidates_inside(terrain, swing, com, euler)
+                cands, inside, ranked = self._candidates_ranked(terrain, swing, com, euler)
                 moved, stalled = com - state.com, False
         if self.cfg.selector_ranking == "intended" and np.linalg.norm(moved - intended[:3]) >= STALL_MOVE:
-            cands, inside = self._candidates_intended(terrain, swing, com, euler, state, intended)
+            cands, inside = self._candidates_intended(terrain, swing, com, euler, state, intended, ranked)
         picks = np.empty(3, dtype=np.int64)
         mapping = self.cfg.selector_mapping
         for j, cand in enumerate(cands):
@@ -277,38 +277,60 @@ class PileMDP:
 
     def _candidates_inside(self, terrain: Terrain, legs, com, euler) -> tuple[np.ndarray, np.ndarray]:
         """The n_p candidates of each swing leg at a pose and whether each lies inside the leg's box there."""
-        n_p = self.cfg.n_candidates
-        cands = self.candidates(terrain, legs, com, euler, n_p)
-        inside = self.robot.reachable(np.repeat(legs, n_p), terrain.piles[cands.ravel()], com, euler)
-        return cands, inside.reshape(cands.shape)
+        return self._candidates_ranked(terrain, legs, com, euler)[:2]
 
-    def _candidates_intended(self, terrain: Terrain, legs, com, euler, state: State, intended: np.ndarray):
+    def _candidates_ranked(self, terrain: Terrain, legs, com, euler):
+        """`_candidates_inside` and the ranking (`_ranked`) it cut them from, which `_candidates_intended` reuses
+        at the same pose. With the box metric the ranking's metric is the in-box test (Hexapod.reachable)."""
+        n_p = self.cfg.n_candidates
+        ranked = idx, metric = self._ranked(terrain, legs, com, euler, n_p)
+        cands = idx[:, :n_p]
+        if metric is None:
+            inside = self.robot.reachable(np.repeat(legs, cands.shape[1]), terrain.piles[cands.ravel()], com, euler)
+            return cands, inside.reshape(cands.shape), ranked
+        return cands, metric[:, :n_p] <= 1.0, ranked
+
+    def _candidates_intended(self, terrain: Terrain, legs, com, euler, state: State, intended: np.ndarray,
+                             ranked=None):
         """EnvConfig.selector_ranking "intended": the n_p candidates, ranked first by whether they lie inside the
         leg's box at the pose reached (com, euler), then by the box metric at the pose the action asked for
-        (state moved by `intended`), among the 3 n_p box-nearest piles at the pose reached."""
+        (state moved by `intended`), among the 3 n_p box-nearest piles at the pose reached. `ranked`: `_ranked`
+        at (com, euler), used when its pool is the one 3 n_p candidates are cut from."""
         n_p = self.cfg.n_candidates
-        pool = self.candidates(terrain, legs, com, euler, 3 * n_p)
+        if ranked is None or ranked[0].shape[1] != self._pool_size(3 * n_p, terrain.n):
+            ranked = self._ranked(terrain, legs, com, euler, 3 * n_p)
+        idx, metric = ranked
+        pool = idx[:, : 3 * n_p]
         n = pool.shape[1]  # fewer on a field of fewer piles
         rows, flat = np.arange(len(legs))[:, None], terrain.piles[pool.ravel()]
-        inside = self.robot.reachable(np.repeat(legs, n), flat, com, euler)
+        if metric is None:
+            inside = self.robot.reachable(np.repeat(legs, n), flat, com, euler).reshape(pool.shape)
+        else:
+            inside = metric[:, : 3 * n_p] <= 1.0
         com_i, euler_i = state.com + intended[:3], state.euler + np.array([intended[3], intended[4], 0.0])
         there = self.robot.box_metric(np.repeat(legs, n), flat, com_i, euler_i)
-        order = np.lexsort((there.reshape(pool.shape), ~inside.reshape(pool.shape)), axis=1)[:, :n_p]
-        return pool[rows, order], inside.reshape(pool.shape)[rows, order]
+        order = np.lexsort((there.reshape(pool.shape), ~inside), axis=1)[:, :n_p]
+        return pool[rows, order], inside[rows, order]
 
-    def _stance_fraction(self, state: State, d: np.ndarray, base: np.ndarray | None = None) -> float:
+    def _stance_fraction(self, state: State, d: np.ndarray, base: np.ndarray | None = None,
+                         holding: np.ndarray | None = None) -> float:
         """The largest t in [0, 1] (bisection, 1/2^STANCE_BISECTIONS) with every stance foot inside one box of
         its leg at both the current pose and the pose moved by base + t·d (see EnvConfig.stance_projection; the
-        endpoint check's stance rows); the pose moved by `base` (default: the current pose) passes."""
+        endpoint check's stance rows); the pose moved by `base` (default: the current pose) passes. `holding`:
+        the stance rows of Hexapod.in_boxes at the current pose, when the caller has them."""
         legs, feet = state.stance_legs, state.feet[state.stance_legs]
         base = np.zeros(5) if base is None else base
-        holding = self.robot.in_boxes(legs, feet, state.com, state.euler)  # (n_boxes, 3) at the current pose
+        robot = self.robot
+        if holding is None:
+            holding = robot.in_boxes(legs, feet, state.com, state.euler)  # (n_boxes, 3) at the current pose
+        lin, off = robot._box_rows_all(legs)  # Hexapod.in_boxes, inlined
 
         def inside(t: float) -> bool:
             m = base + t * d
             com = state.com + m[:3]
             euler = state.euler + np.array([m[3], m[4], 0.0])
-            return bool(np.all(np.any(holding & self.robot.in_boxes(legs, feet, com, euler), axis=0)))
+            u = np.einsum("zkab,kb->zka", lin, (feet - com) @ rotation_view(euler)) - off
+            return bool(((abs_max3(u) <= 1.0) & holding).any(axis=0).all())
 
         if inside(1.0):
             return 1.0
@@ -321,19 +343,20 @@ class PileMDP:
     def _stance_move(self, state: State, d: np.ndarray) -> np.ndarray:
         """EnvConfig.stance_projection and stance_slide: d shortened to the stance boxes' edge, then the rest of
         its CoM part slid along the box faces it met (their normals removed), at most twice more."""
-        t = self._stance_fraction(state, d)
+        legs, feet = state.stance_legs, state.feet[state.stance_legs]
+        holding = self.robot.in_boxes(legs, feet, state.com, state.euler)  # (n_boxes, 3) at the current pose
+        t = self._stance_fraction(state, d, holding=holding)
         move = d * t
         if t >= 1.0 or not self.cfg.stance_slide:
             return move
-        legs, feet = state.stance_legs, state.feet[state.stance_legs]
         rest = np.zeros(5)
         rest[:3] = (1.0 - t) * d[:3]  # the attitude change stays shortened
         for _ in range(2):
             euler = state.euler + np.array([move[3], move[4], 0.0])
-            boxes = np.maximum(self.robot.common_box(legs, feet, state.com, state.euler, state.com + move[:3], euler),
-                               0)  # the box each stance foot keeps
+            both = holding & self.robot.in_boxes(legs, feet, state.com + move[:3], euler)  # Hexapod.common_box:
+            boxes = np.where(both.any(axis=0), np.argmax(both, axis=0), 0)  # the box each stance foot keeps (or 0)
             u = self.robot.box_coords(legs, feet, state.com + move[:3], euler, boxes)  # (3, 3), in the box kept
-            jac = -(self.robot._lin_b[boxes, legs] @ euler_to_matrix(euler).T)  # ∂u/∂com, (3, 3, 3)
+            jac = -(self.robot._lin_b[boxes, legs] @ rotation_view(euler).T)  # ∂u/∂com, (3, 3, 3)
             du = jac @ rest[:3]
             binding = (np.abs(u) > 1.0 - SLIDE_FACE) & (np.sign(u) * du > 0)
             if not binding.any():
@@ -342,7 +365,7 @@ class PileMDP:
             rest[:3] -= np.linalg.pinv(normals) @ (normals @ rest[:3])
             if np.linalg.norm(rest[:3]) < 1e-6:
                 break
-            s = self._stance_fraction(state, rest, move)
+            s = self._stance_fraction(state, rest, move, holding)
             move, rest = move + s * rest, (1.0 - s) * rest
             if s >= 1.0:
                 break
@@ -352,23 +375,32 @@ class PileMDP:
         """The n piles "nearest" to each leg's box centre at pose (com, euler), nearest first, by
         EnvConfig.candidate_metric: (len(legs), n) indices, or (n,) for one leg given as a scalar. All legs in one
         vectorised pass (twice per env step: the proposal's footholds and the next observation's local graph)."""
-        one = np.ndim(legs) == 0
-        legs = np.atleast_1d(legs)
+        idx = self._ranked(terrain, np.atleast_1d(legs), com, euler, n)[0][:, :n]
+        return idx[0] if np.ndim(legs) == 0 else idx
+
+    def _pool_size(self, n: int, n_piles: int) -> int:
+        """How many horizontally nearest piles `_ranked` ranks for n candidates."""
+        return min(max(n, CANDIDATE_POOL) if self.cfg.candidate_metric == "box" else n, n_piles)
+
+    def _ranked(self, terrain: Terrain, legs: np.ndarray, com, euler, n: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """The whole ranking `candidates` cuts its first n from: (len(legs), `_pool_size`) pile indices, and
+        with the box metric their Hexapod.box_metric in the same order (None for the euclidean metric)."""
         centres = self.robot.box_center_world(legs, com, euler)
-        d = np.sum((terrain.piles[None, :, :2] - centres[:, None, :2]) ** 2, axis=-1)  # (L, P)
-        box = self.cfg.candidate_metric == "box"
-        k = min(max(n, CANDIDATE_POOL) if box else n, terrain.n)
+        piles = terrain.piles
+        dx, dy = piles[:, 0] - centres[:, 0, None], piles[:, 1] - centres[:, 1, None]
+        d = dx * dx + dy * dy  # (L, P) squared horizontal distances
+        k = self._pool_size(n, terrain.n)
         if k < terrain.n:
             idx = np.argpartition(d, k - 1, axis=1)[:, :k]
         else:
             idx = np.tile(np.arange(terrain.n), (len(legs), 1))
         rows = np.arange(len(legs))[:, None]  # fancy indexing: take_along_axis without its per-call overhead
         idx = idx[rows, np.lexsort((idx, d[rows, idx]))]  # by distance, ties by index
-        if box:
-            u = self.robot.box_metric(np.repeat(legs, k), terrain.piles[idx.ravel()], com, euler)
-            idx = idx[rows, np.argsort(u.reshape(len(legs), k), axis=1, kind="stable")]
-        idx = idx[:, :n]
-        return idx[0] if one else idx
+        if self.cfg.candidate_metric != "box":
+            return idx, None
+        u = self.robot.box_metric(np.repeat(legs, k), piles[idx.ravel()], com, euler).reshape(len(legs), k)
+        order = np.argsort(u, axis=1, kind="stable")
+        return idx[rows, order], u[rows, order]
 
     def commit(self, state: State, proposal: Proposal, result: FeasibilityResult | None) -> StepResult:
         """Apply the verdict: feasible → s'_{t+1}, tripods swap; otherwise the state stays. Rewards eq. (4)–(5)."""

@@ -1,12 +1,16 @@
-"""The whole training pipeline, measured in one run (`python -m bench.pipeline`, ~5 min with the defaults).
+"""The whole training pipeline, measured in one run (`python -m bench.pipeline`, ~15 min with the defaults).
 
 1. The feasibility pool alone (bench.pool's replay, from the router's own session with no learner competing, of
    the requests that still need the NLP: `bench.requests.nlp_requests`): pool_w1_req_s, pool_w2_req_s, each the
    median of --pool-rounds rounds that alternate 1 and 2 workers (ratio_pool_w2_w1 is the ratio of the two
    medians; pool_rounds_ratio each round's w2/w1).
 2. deploy.serial (one process: envs + in-process TFM + PPO) for --steps env steps: serial_steps_s.
-3. deploy.local with 1 and 2 workers (router in the launcher, learner, --actors actors) for the same steps and
-   PPO settings: local_w1_steps_s, local_w2_steps_s; from the w2 run, busy_fraction_w2 (share of the workers'
+3. deploy.local with 1 and 2 workers (router in the launcher, learner, one actor) for the same steps and
+   PPO settings: local_w1_steps_s, local_w2_steps_s; the 2-worker run again with 2 actors: local_w2_a2_steps_s.
+   steps_1m_h_a1 / steps_1m_h_a2: hours for 1M env steps at those rates with 1 / 2 actors, steps_1m_h the
+   better of the two; learner_cpu_ms_per_step: the learner's CPU per trained env step (steady window, 1 actor);
+   dropped_lag_share_a1 / _a2: share of the frames the learner received that it dropped as too old. From the w2
+   run, busy_fraction_w2 (share of the workers'
    wall time spent serving requests, from their metrics) and cpu_share (CPU seconds per role from
    /proc/<pid>/stat; "router" is the launcher process, which runs the router). Busy fraction is wall time per
    request (decode + TFM + reply) over wall time: a worker waiting for a core counts as busy, so compare it with
@@ -16,8 +20,7 @@
    defaults).
 4. deploy.local with 2 workers and --no-certificate (every valid step solved, as before the certificate):
    local_w2_nocert_steps_s, and ratio_cert_nocert = local_w2_steps_s / local_w2_nocert_steps_s; with
-   --no-actor-certificate (the workers certify): local_w2_workercert_steps_s. steps_1m_h: hours for 1M env
-   steps at local_w2_steps_s.
+   --no-actor-certificate (the workers certify): local_w2_workercert_steps_s.
 5. deploy.local with 2 workers in `--regime dynamic` (T = 0.12 s, μ = 0.15: friction binds, the refutation and
    the certificate's path LPs decide most steps): local_w2_dynamic_steps_s, dynamic_over_default_steps_s (its
    ratio to local_w2_steps_s, the same command otherwise) and dynamic_nlp_share (share of the endpoint-passing
@@ -26,8 +29,10 @@
 Every steps/s is steady-state *training* throughput: env steps trained on between the first and the last PPO
 update divided by the time between them (from TensorBoard event times for serial, from the learner for local),
 so start-up (imports, TFM builds) and the first batch are excluded and serial and local are comparable. The
-policy starts from --set (default: nearest-pile footholds and small steps, so that ~40 % of proposals reach the
-NLP; with the plain initialisation ~2 % do and the pool hardly matters). `other_load_cores` is CPU used on the
+local runs train the shipped recipe (deploy.local's default preset: three boxes, Np drawn from 400/500/600, 5
+epochs, row minibatches, 2,048 frames per update) without the final evaluation. The policy starts from --set
+(default: nearest-pile footholds and small steps, so that ~40 % of proposals reach the NLP; with the plain
+initialisation ~2 % do and the pool hardly matters). `other_load_cores` is CPU used on the
 machine by processes outside the bench during each phase. The last line is JSON.
 """
 
@@ -119,11 +124,12 @@ def measure_serial(a, tmp: str) -> dict:
     return {"steps_s": rate, "wall_s": wall, "other_load_cores": other}
 
 
-def measure_local(a, tmp: str, workers: int, *flags: str, tag: str = "") -> dict:
+def measure_local(a, tmp: str, workers: int, *flags: str, tag: str = "", actors: int = 1) -> dict:
     name = f"local_w{workers}{tag}"
-    cmd = ["deploy.local", "--feasibility", "tfm", "--env", a.env, "--actors", str(a.actors), "--workers",
+    cmd = ["deploy.local", "--feasibility", "tfm", "--env", a.env, "--actors", str(actors), "--workers",
            str(workers), "--envs-per-actor", str(a.envs), "--total-steps", str(a.steps), "--frames-per-batch",
-           str(a.frames_per_batch), "--logdir", tmp, "--name", name, "--quiet", *flags, "--set", *a.set]
+           str(a.frames_per_batch), "--logdir", tmp, "--name", name, "--quiet", "--final-eval", "0", *flags,
+           "--set", *a.set]
     wall, other = _run(cmd, timeout=1200)
     s = json.load(open(os.path.join(tmp, name, "local_summary.json")))
     st = s["steady"]
@@ -134,18 +140,21 @@ def measure_local(a, tmp: str, workers: int, *flags: str, tag: str = "") -> dict
     valid = [sum(v) for v in zip(*(_values(run_dir, f"feasibility/{r}") for r in ("ok", "dynamics", "time_limit")))]
     nlp, cert = _values(run_dir, "tfm/stage/nlp"), _values(run_dir, "tfm/certified_share")
     refuted = _values(run_dir, "tfm/stage/refutation")
+    learner = s["learner"]
     return {"steps_s": st["train_steps_s"], "busy_fraction": st["busy_fraction"], "cpu_s": st["cpu_s"],
             "cores": st["cores"], "cpu_share": st["cpu_share"], "wall_s": wall,
             "valid_share": sum(valid) / len(valid), "nlp_share": sum(nlp) / max(len(nlp), 1),
             "certified_share": sum(cert) / max(len(cert), 1), "refuted_share": sum(refuted) / max(len(refuted), 1),
-            "dropped_lag": s["learner"].get("dropped_lag"), "other_load_cores": other}
+            "dropped_lag": learner.get("dropped_lag"),
+            "dropped_lag_share": learner.get("dropped_lag", 0) / max(learner.get("frames_received", 0), 1),
+            "learner_cpu_ms_per_step": 1e3 * st["cores"]["learner"] / st["train_steps_s"], "other_load_cores": other}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.pipeline", description=__doc__.split("\n\n")[0])
-    p.add_argument("--steps", type=int, default=6144, help="env steps per serial / local run")
-    p.add_argument("--frames-per-batch", type=int, default=1024, help="frames per PPO update (PPO otherwise default)")
-    p.add_argument("--actors", type=int, default=1, help="actor processes of the local runs")
+    p.add_argument("--steps", type=int, default=10240, help="env steps per serial / local run")
+    p.add_argument("--frames-per-batch", type=int, default=2048,
+                   help="frames per PPO update (default %(default)s, the shipped recipe's)")
     p.add_argument("--envs", type=int, default=8, help="envs per actor (and of the serial run)")
     p.add_argument("--env", default="E1", help="terrain of the serial and local runs (default %(default)s)")
     p.add_argument("--pool-requests", type=int, default=400, help="requests (that need the NLP) per pool round")
@@ -161,6 +170,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_pipeline_") as tmp:
         serial = measure_serial(a, tmp)
         local = {m: measure_local(a, tmp, m) for m in (1, 2)}
+        a2 = measure_local(a, tmp, 2, tag="_a2", actors=2)
         nocert = measure_local(a, tmp, 2, "--no-certificate", tag="_nocert")
         workercert = measure_local(a, tmp, 2, "--no-actor-certificate", tag="_workercert")
         dynamic = measure_local(a, tmp, 2, "--regime", "dynamic", tag="_dynamic")
@@ -172,7 +182,14 @@ def main(argv=None) -> int:
         "local_w2_nocert_steps_s": round(nocert["steps_s"], 1),
         "local_w2_workercert_steps_s": round(workercert["steps_s"], 1),
         "ratio_cert_nocert": round(w2["steps_s"] / nocert["steps_s"], 3),
-        "steps_1m_h": round(1e6 / w2["steps_s"] / 3600, 2),
+        "local_w2_a2_steps_s": round(a2["steps_s"], 1),
+        "steps_1m_h": round(1e6 / max(w2["steps_s"], a2["steps_s"]) / 3600, 2),
+        "steps_1m_h_a1": round(1e6 / w2["steps_s"] / 3600, 2), "steps_1m_h_a2": round(1e6 / a2["steps_s"] / 3600, 2),
+        "learner_cpu_ms_per_step": round(w2["learner_cpu_ms_per_step"], 3),
+        "learner_cpu_ms_per_step_a2": round(a2["learner_cpu_ms_per_step"], 3),
+        "dropped_lag_share_a1": round(w2["dropped_lag_share"], 3),
+        "dropped_lag_share_a2": round(a2["dropped_lag_share"], 3),
+        "cores_a2": {k: round(v, 3) for k, v in a2["cores"].items()},
         "local_w2_dynamic_steps_s": round(dynamic["steps_s"], 1),
         "dynamic_over_default_steps_s": round(dynamic["steps_s"] / w2["steps_s"], 3),
         "dynamic_nlp_share": round(dynamic["nlp_share"] / max(dynamic["valid_share"], 1e-9), 4),
@@ -202,10 +219,11 @@ def main(argv=None) -> int:
                              "serial": round(serial["other_load_cores"], 2),
                              "local_w1": round(w1["other_load_cores"], 2),
                              "local_w2": round(w2["other_load_cores"], 2),
+                             "local_w2_a2": round(a2["other_load_cores"], 2),
                              "local_w2_nocert": round(nocert["other_load_cores"], 2),
                              "local_w2_workercert": round(workercert["other_load_cores"], 2),
                              "local_w2_dynamic": round(dynamic["other_load_cores"], 2)},
-        "settings": {"steps": a.steps, "frames_per_batch": a.frames_per_batch, "actors": a.actors, "envs": a.envs,
+        "settings": {"steps": a.steps, "frames_per_batch": a.frames_per_batch, "envs": a.envs,
                      "env": a.env, "set": a.set, "serial_threads": a.serial_threads,
                      "pool_requests": a.pool_requests, "concurrency": a.concurrency, "pool_rounds": a.pool_rounds},
         "bench_wall_s": round(time.perf_counter() - t0, 1), "load_avg_1min": round(os.getloadavg()[0], 2),

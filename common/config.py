@@ -349,7 +349,10 @@ class PolicyConfig:
     critic_shares_encoder: bool = False
     """False: the value network has its own encoder of the same design (separate weights). True: it runs the
     actor's GAT without gradient (saves the critic's GAT backward and parameters; the value loss then cannot
-    shape the pile features)."""
+    shape the pile features). Measured (issue 30, docs/runtime.md): ~20 % less learner CPU per frame, and on E2
+    with the shipped recipe (100k steps, one seed) learning curves and validation ASR within noise of False.
+    Not the default: every shipped policy and run was trained with False, and a run resumes only its own
+    policy config."""
 
 
 @dataclass(frozen=True)

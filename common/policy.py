@@ -33,7 +33,7 @@ Structure (one forward, batch of N frames):
 6. **Value network**: by default the same design with separate weights (`critic_shares_encoder=False`), so the
    value regression, whose targets are an order of magnitude larger than the advantages, cannot disturb the
    policy's pile features. `critic_shares_encoder=True` instead reads the actor's GAT through a detached view
-   (the critic then trains only its own readout and MLP), which halves the GAT cost of an update.
+   (the critic then trains only its own MLP), which saves the critic's GAT backward: ~20 % of an update.
 """
 
 from __future__ import annotations
@@ -130,48 +130,84 @@ class FieldEncoder(nn.Module):
         self.dedup_fields = True
         """Encode each distinct field once (always, in use); False encodes every frame's field (benchmarks)."""
         self.cache_fields = 0
-        """Inference only: keep the node embeddings of up to this many recent fields across calls, keyed by
-        field_id (0: off). An actor steps the same few fields for whole episodes, so this skips the GAT on nearly
-        every step. Used only with gradients off; `clear_cache` (called by `load_actor_weights`) drops it."""
-        self._cache: dict[int, torch.Tensor] = {}
+        """Inference only: keep the node embeddings and global readouts of up to this many recent fields across
+        calls, keyed by field_id (0: off). An actor steps the same few fields for whole episodes, so this skips
+        the GAT on nearly every step. Used only with gradients off; `clear_cache` (called by
+        `load_actor_weights`) drops it."""
+        self._cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def clear_cache(self) -> None:
         self._cache.clear()
 
-    def _encode(self, uniq, first, piles, mask_u, knn) -> torch.Tensor:
-        """(U, P, D) node embeddings of the distinct fields, from the cache where it holds them."""
+    def _encode(self, uniq, first, piles, mask_u, knn) -> tuple[torch.Tensor, torch.Tensor]:
+        """(U, P, D) node embeddings of the distinct fields and their global readouts (U, 2D), from the cache
+        where it holds them."""
         if not self.cache_fields or torch.is_grad_enabled():
-            return self.nodes(piles[first], mask_u, knn[first])
+            h = self.nodes(piles[first], mask_u, knn[first])
+            return h, self._global(h, mask_u)
         ids = uniq.tolist()
         missing = [i for i, f in enumerate(ids) if f not in self._cache]
         if missing:
             m = torch.tensor(missing, dtype=torch.long)
             fresh = self.nodes(piles[first[m]], mask_u[m], knn[first[m]])
+            glob = self._global(fresh, mask_u[m])
             for j, i in enumerate(missing):
-                self._cache[ids[i]] = fresh[j]
+                self._cache[ids[i]] = (fresh[j], glob[j])
         for f in ids:  # least recently used last out: re-insert what this call uses
             self._cache[f] = self._cache.pop(f)
-        out = torch.stack([self._cache[f] for f in ids])
+        h = torch.stack([self._cache[f][0] for f in ids])
+        glob = torch.stack([self._cache[f][1] for f in ids])
         while len(self._cache) > max(self.cache_fields, len(ids)):
             self._cache.pop(next(iter(self._cache)))
-        return out
+        return h, glob
+
+    @staticmethod
+    def _global(h: torch.Tensor, mask_u: torch.Tensor) -> torch.Tensor:
+        """(U, 2D): masked mean ‖ masked max of each field's node embeddings."""
+        mf = mask_u.unsqueeze(-1).to(h.dtype)
+        mean = (h * mf).sum(1) / mf.sum(1).clamp_min(1.0)
+        mx = h.masked_fill(~mask_u.unsqueeze(-1), float("-inf")).amax(1)
+        return torch.cat([mean, mx], dim=-1)
 
     @property
     def global_dim(self) -> int:
         return 2 * self.cfg.gat_dim
 
     def nodes(self, piles: torch.Tensor, mask: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
-        """Node embeddings (U, P, D) of U fields; padding rows are zero."""
+        """Node embeddings (U, P, D) of U fields; padding rows are zero.
+
+        Fields whose real piles come first (as `PileMDP` lays them out: mask = [True] * n + [False] * (P − n)) and
+        whose neighbours are all real are encoded unpadded, one group per pile count n, and padded back with
+        zeros: the same embeddings (padding never reaches a real node) without computing or masking the P − n
+        padding nodes, 17 % of the work when Np is drawn from 400/500/600 with P = 600. Any other layout takes
+        the masked pass over all P nodes."""
+        U, P, _ = piles.shape
+        n = mask.sum(1)
+        sizes = n.tolist()
+        if U and 0 < min(sizes) < P and bool((mask == (torch.arange(P, device=mask.device) < n[:, None])).all()):
+            groups = [(size, (n == size).nonzero().squeeze(1)) for size in sorted(set(sizes))]
+            if all(int(knn[idx, :size].max()) < size for size, idx in groups):
+                parts = [F.pad(self._nodes(piles[idx, :size], None, knn[idx, :size]), (0, 0, 0, P - size))
+                         for size, idx in groups]
+                order = torch.cat([idx for _, idx in groups]).argsort()
+                return torch.cat(parts).index_select(0, order)
+        return self._nodes(piles, mask, knn)
+
+    def _nodes(self, piles: torch.Tensor, mask: torch.Tensor | None, knn: torch.Tensor) -> torch.Tensor:
+        """The GAT layers over U fields of P nodes; mask None: every node is real (nothing to mask)."""
         U, P, _ = piles.shape
         self_idx = torch.arange(P, device=piles.device).view(1, P, 1).expand(U, P, 1)
         nbr = torch.cat([self_idx, knn.long()], dim=-1)  # (U, P, 1 + k)
         gidx = (nbr + P * torch.arange(U, device=piles.device).view(U, 1, 1)).reshape(-1)
-        nbr_valid = mask.reshape(-1)[gidx].view(nbr.shape) & mask.unsqueeze(-1)
-        nbr_valid[..., 0] = True  # self always: a padded node's softmax stays finite (its output is zeroed below)
-        m = mask.unsqueeze(-1)
-        zero = piles.new_zeros(())
-        full = bool(mask.all())  # no padding (Np = max_piles): the masking below would change nothing
-        h = piles if full else torch.where(m, piles, zero)  # `where`, not a product: NaN padding cannot leak
+        full = mask is None or bool(mask.all())  # no padding: the masking below would change nothing
+        if full:
+            nbr_valid = torch.ones(nbr.shape, dtype=torch.bool, device=piles.device)  # its shape only
+            h = piles
+        else:
+            nbr_valid = mask.reshape(-1)[gidx].view(nbr.shape) & mask.unsqueeze(-1)
+            nbr_valid[..., 0] = True  # self always: a padded node's softmax stays finite (its output is zeroed)
+            m, zero = mask.unsqueeze(-1), piles.new_zeros(())
+            h = torch.where(m, piles, zero)  # `where`, not a product: NaN padding cannot leak
         for layer in self.layers:
             h = F.elu(layer(h, gidx, nbr_valid, full))
             h = h if full else torch.where(m, h, zero)
@@ -189,18 +225,20 @@ class FieldEncoder(nn.Module):
         first = torch.full((U,), N, dtype=torch.long, device=fid.device)
         first.scatter_reduce_(0, inv, torch.arange(N, device=fid.device), reduce="amin")
         mask_u = pile_mask[first].bool()
-        h = self._encode(uniq, first, piles, mask_u, knn)  # (U, P, D): the GAT runs once per distinct field
-        mf = mask_u.unsqueeze(-1).to(h.dtype)
-        mean = (h * mf).sum(1) / mf.sum(1).clamp_min(1.0)
-        mx = h.masked_fill(~mask_u.unsqueeze(-1), float("-inf")).amax(1)
-        glob = torch.cat([mean, mx], dim=-1)[inv]  # (N, 2D)
+        h, glob = self._encode(uniq, first, piles, mask_u, knn)  # the GAT runs once per distinct field
+        glob = glob[inv]  # (N, 2D)
 
+        # Per swing leg: local_mlp([node embedding, local_rel]) of each of its L nearest piles. The MLP's linear
+        # layer is split, W [e; r] = W_e e + W_r r, and W_e applied to the U·P nodes before the gather (not to
+        # the N·3·L gathered copies): the same function, a 7× smaller matmul and half the gathered width.
         L = local_idx.shape[-1]
-        li = local_idx.long().reshape(N, N_SWING * L)
-        rows = inv.unsqueeze(-1).expand(N, N_SWING * L)
-        emb = h[rows, li].view(N, N_SWING, L, -1)  # node embeddings of each leg's nearest piles
-        valid = mask_u[rows, li].view(N, N_SWING, L, 1).to(h.dtype)
-        feat = self.local_mlp(torch.cat([emb, local_rel], dim=-1)) * valid  # (N, 3, L, local_dim)
+        U, P, D = h.shape
+        flat = (inv.unsqueeze(-1) * P + local_idx.long().reshape(N, N_SWING * L)).reshape(-1)  # rows of (U·P)
+        lin = self.local_mlp[0]
+        node_part = (h.reshape(U * P, D) @ lin.weight[:, :D].T).index_select(0, flat)
+        pre = node_part.view(N, N_SWING, L, -1) + local_rel @ lin.weight[:, D:].T + lin.bias
+        valid = mask_u.reshape(-1).index_select(0, flat).view(N, N_SWING, L, 1).to(h.dtype)
+        feat = self.local_mlp[1:](pre) * valid  # (N, 3, L, local_dim)
         legs = F.elu(self.leg_lin(feat.flatten(-2)))  # nearest-first concatenation → (N, 3, leg_dim)
         return glob, legs
 

@@ -43,8 +43,28 @@ def rotation_rows(roll, pitch, yaw, lib=math) -> list[list]:
 
 def euler_to_matrix(euler) -> np.ndarray:
     """Body→world rotation R = R_z(yaw) R_y(pitch) R_x(roll) for euler = (roll, pitch, yaw)."""
-    r, p, y = (float(v) for v in euler)  # scalar math: several times faster than numpy on 3 numbers
-    return np.array(rotation_rows(r, p, y))
+    return rotation_view(euler).copy()
+
+
+def rotation_view(euler) -> np.ndarray:
+    """`euler_to_matrix` as a shared read-only array, memoised on the angles' bytes (a step evaluates the same few
+    attitudes many times; bytes, not values, so that -0.0 and 0.0 stay apart and the result is bit-identical)."""
+    return _rotation_of(np.asarray(euler, dtype=float).tobytes())
+
+
+@functools.lru_cache(maxsize=256)
+def _rotation_of(key: bytes) -> np.ndarray:
+    r, p, y = (float(v) for v in np.frombuffer(key))  # scalar math: several times faster than numpy on 3 numbers
+    m = np.array(rotation_rows(r, p, y))
+    m.flags.writeable = False
+    return m
+
+
+def abs_max3(u: np.ndarray) -> np.ndarray:
+    """The largest |entry| along the last axis, of length 3 (the ∞-norm of box coordinates): two elementwise
+    maxima, several times cheaper than a reduction over so short an axis; exact, NaN propagating like max."""
+    a = np.abs(u)
+    return np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2])
 
 
 def plane_attitude(points: np.ndarray, yaw: float = 0.0) -> np.ndarray:
@@ -80,6 +100,7 @@ class Hexapod:
         self._halves_b = np.broadcast_to(halves[:, None], (self.n_boxes, 6, 3))
         self._lin_b = self.leg_rot[None] / halves[:, None, :, None]  # (B, 6, 3, 3): leg_rot rows over half-sizes
         self._off_b = np.einsum("zkab,zkb->zka", self._lin_b, self._centers_b)  # (B, 6, 3)
+        self._box_rows_memo: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # see _box_rows_all
         # the principal box (box 0), which the observation, the reset pose and the candidate pools are relative to
         self.box_center_leg, self.box_half = centers_leg[0], halves[0]
         self.box_center = self._centers_b[0]
@@ -122,23 +143,37 @@ class Hexapod:
 
     def box_coords_all(self, legs, feet_world, com, euler) -> np.ndarray:
         """`box_coords` in every box: (n_boxes, k, 3)."""
+        lin, off = self._box_rows_all(legs)
+        return np.einsum("zkab,kb->zka", lin, self._body(feet_world, com, euler)) - off
+
+    def _box_rows_all(self, legs) -> tuple[np.ndarray, np.ndarray]:
+        """(_lin_b[:, legs], _off_b[:, legs]), memoised on the leg list: a step asks for the same few (the
+        tripods, repeated per candidate), and gathering them costs more than the product."""
         legs = np.asarray(legs)
-        body = self._body(feet_world, com, euler)
-        return np.einsum("zkab,kb->zka", self._lin_b[:, legs], body) - self._off_b[:, legs]
+        key = (legs.dtype.str, legs.shape, legs.tobytes())
+        memo = self._box_rows_memo
+        rows = memo.get(key)
+        if rows is None:
+            if len(memo) >= 256:
+                memo.clear()
+            rows = memo[key] = (self._lin_b[:, legs], self._off_b[:, legs])
+            for a in rows:
+                a.flags.writeable = False
+        return rows
 
     @staticmethod
     def _body(feet_world, com, euler) -> np.ndarray:
         """World feet (k, 3) in the body frame at pose (com, euler): R^T (p - r)."""
-        return (np.asarray(feet_world, dtype=float) - np.asarray(com, dtype=float)) @ euler_to_matrix(euler)
+        return (np.asarray(feet_world, dtype=float) - np.asarray(com, dtype=float)) @ rotation_view(euler)
 
     def box_metric(self, legs, feet_world, com, euler) -> np.ndarray:
         """(k,) the smallest over the leg's boxes of the largest |box coordinate|: ≤ 1 iff the foot is reachable
         (inside some box); with one box, the ∞-norm of `box_coords`."""
-        return np.abs(self.box_coords_all(legs, feet_world, com, euler)).max(axis=-1).min(axis=0)
+        return abs_max3(self.box_coords_all(legs, feet_world, com, euler)).min(axis=0)
 
     def in_boxes(self, legs, feet_world, com, euler) -> np.ndarray:
         """(n_boxes, k) bool: each foot inside each box of its leg."""
-        return np.all(np.abs(self.box_coords_all(legs, feet_world, com, euler)) <= 1.0, axis=-1)
+        return abs_max3(self.box_coords_all(legs, feet_world, com, euler)) <= 1.0
 
     def reachable(self, legs, feet_world, com, euler) -> np.ndarray:
         """(k,) bool: eq. (7) for each foot, inside some box of its leg."""
@@ -162,7 +197,7 @@ class Hexapod:
 
     def box_center_world(self, legs, com, euler) -> np.ndarray:
         """World positions of the box centres of `legs` at body pose (com, euler)."""
-        return np.asarray(com, dtype=float) + self.box_center[np.asarray(legs)] @ euler_to_matrix(euler).T
+        return np.asarray(com, dtype=float) + self.box_center[np.asarray(legs)] @ rotation_view(euler).T
 
     def joint_angles(self, feet_world, com, euler) -> np.ndarray:
         """IK of all six legs for world feet (6, 3) at a body pose; NaN rows where out of range."""

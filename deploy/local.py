@@ -10,8 +10,10 @@ one progress line per learner update (steps, env and training steps/s, success r
 run's bus while it trains (docs/cluster.md); they take no part in training.
 
 Default --total-steps is 200 000: a fifth of the paper's 1M, enough for the success rate to move on E1, and
-finite: about 20–30 minutes on a 2-core machine (bench.pipeline measured 140–190 trained steps/s with 2 workers
-and the certificate, 46–62 without it; the learner's PPO update is what limits the rate). Child logs go to
+finite: about 10–15 minutes on a 2-core machine (bench.pipeline measured 340–410 trained steps/s with 2 workers
+and the certificate, 1 or 2 actors, 66 without it; the actors' MDP steps are what limits the rate). Each actor
+takes its share of a batch per weights version (frames_ahead), so the actors collect what the learner trains
+on rather than frames it would drop as too old. Child logs go to
 <logdir>/<name>/logs/, TensorBoard events and checkpoint.pt to <logdir>/<name>/; --resume continues that
 checkpoint. At exit the launcher writes <logdir>/<name>/local_summary.json (exit codes, pids, CPU seconds per
 role, the steady-state window between the learner's first and last update: training steps/s, worker busy
@@ -107,12 +109,12 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def run_config_for(a: argparse.Namespace, endpoint: str) -> RunConfig:
-    """`a.rc` with the router's endpoint and the actors' frames_ahead: enough steps with one weights version for
-    the actors left after one dies to fill a batch, plus what its envs may hold in unfinished segments. An actor
-    then never runs far ahead of a learner slower than the envs (the learner would drop those frames as too
-    old)."""
+    """`a.rc` with the router's endpoint and the actors' frames_ahead: each actor's share of a batch (the
+    learner consumes frames_per_batch frames per version) plus what its envs may hold in unfinished segments. The
+    actors together then collect about what the learner trains on, instead of frames it would drop as too old;
+    an actor left short by a dead peer goes on after actors.actor.RELEASE_AFTER s."""
     ac = a.rc.actor
-    ahead = -(-a.rc.train.frames_per_batch // max(1, a.actors - 1)) + ac.envs * ac.segment
+    ahead = -(-a.rc.train.frames_per_batch // max(1, a.actors)) + ac.envs * ac.segment
     return dataclasses.replace(a.rc, bus=dataclasses.replace(a.rc.bus, endpoint=endpoint),
                                actor=dataclasses.replace(ac, frames_ahead=ahead))
 

@@ -43,14 +43,16 @@ def synthetic_batch(
     n_envs: int = 8,
     T: int = 256,
     episodes_per_env: int = 3,
-    n_piles: int = 600,
+    n_piles: int | tuple[int, ...] = 600,
     max_piles: int = 600,
     n_local: int = 16,
     seed: int = 0,
     actor=None,
 ) -> TensorDict:
-    """A [n_envs, T] batch; each row holds `episodes_per_env` episodes of random lengths, each on its own field.
-    With `actor`, actions and their log-probabilities come from it (as a collector would write them)."""
+    """A [n_envs, T] batch; each row holds `episodes_per_env` episodes of random lengths, each on its own field
+    of `n_piles` piles (several values: each episode draws one, as EnvConfig.piles_draw does). With `actor`,
+    actions and their log-probabilities come from it (as a collector would write them)."""
+    draw = (n_piles,) if isinstance(n_piles, int) else tuple(n_piles)
     gen = torch.Generator().manual_seed(seed)
     rows = []
     next_field_id = 1 + seed * 1_000_003
@@ -60,7 +62,8 @@ def synthetic_batch(
         frames, nexts = [], []
         for e in range(len(bounds) - 1):
             length = bounds[e + 1] - bounds[e]
-            field = make_field(n_piles, max_piles, gen)
+            np_ = draw[int(torch.randint(len(draw), (1,), generator=gen))] if len(draw) > 1 else draw[0]
+            field = make_field(np_, max_piles, gen)
             fid = next_field_id
             next_field_id += 1
             # a random walk of the body over length + 1 poses

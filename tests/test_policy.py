@@ -273,3 +273,41 @@ def test_field_cache_gives_the_same_actions_and_is_dropped_with_new_weights():
         assert [len(c) for c in caches] == [2]  # bounded by what one call needs
         load_actor_weights(actor, export_actor_weights(other, 3))
         torch.testing.assert_close(action_distribution_params(actor, td)[0], action_distribution_params(other, td)[0])
+
+
+def test_unpadded_groups_give_the_masked_pass_embeddings_and_gradients():
+    """Fields of 30, 40 and 48 piles padded to 48 (real piles first, as the MDP lays them out): `nodes` encodes
+    each pile count's fields unpadded; embeddings and parameter gradients equal the masked pass over all 48
+    nodes, and a layout it cannot take (a hole in the mask) goes the masked way."""
+    from common.policy import FieldEncoder
+
+    torch.manual_seed(0)
+    enc = FieldEncoder(CFG)
+    gen = torch.Generator().manual_seed(1)
+    fields = [make_field(n, 48, gen) for n in (40, 30, 48, 40)]
+    piles, mask, knn = (torch.stack([f[k] for f in fields]) for k in ("piles", "pile_mask", "knn"))
+
+    def run(fn):
+        enc.zero_grad()
+        h = fn(piles, mask, knn)
+        (h * torch.linspace(-1, 1, h.numel()).view_as(h)).sum().backward()
+        return h.detach(), [p.grad.clone() for p in enc.layers.parameters()]
+
+    h_groups, g_groups = run(enc.nodes)
+    h_masked, g_masked = run(enc._nodes)
+    torch.testing.assert_close(h_groups, h_masked, atol=1e-6, rtol=0)
+    for a, b in zip(g_groups, g_masked):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    assert (h_groups[1, 30:] == 0).all() and (h_groups[1, :30] != 0).any()
+
+    calls = []
+    orig = enc._nodes
+    enc._nodes = lambda p, m, k: calls.append(m is None) or orig(p, m, k)
+    try:
+        enc.nodes(piles, mask, knn)
+        holed = mask.clone()
+        holed[0, 5] = False
+        enc.nodes(piles, holed, knn)
+    finally:
+        del enc._nodes
+    assert calls == [True, True, True, False]  # three unpadded groups, then one masked pass

@@ -136,3 +136,25 @@ def test_a_resumed_run_keeps_the_mdp_switches_it_trained_under(tmp_path):
     for other in ((), ("env.cramped_landing=0",)):
         with pytest.raises(ValueError, match="cramped_landing"):
             open_run(dataclasses.replace(rc, overrides=other), str(tmp_path), "test")
+
+
+def test_values_reuse_the_next_frames_value_exactly_where_the_observation_is_the_same(batches):
+    """`_values` takes V(s_{t+1}) from the next frame's V(s_t) wherever ("next", obs) at t is that frame's obs
+    (within an episode), and runs the critic on the rest (episode ends, each row's last frame, a row that is not
+    consecutive): the values equal the critic's on every ("next", obs) directly."""
+    from common.policy import OBS_KEYS
+
+    b, _ = batches
+    learner = PPOLearner(POL, PPO)
+    data = learner._prepare(b)
+    data.set("proprio", data["proprio"].clone())  # _prepare's copy shares the fixture's tensors
+    data["proprio"][1, 10] += 1.0  # row 1 is not consecutive at 9 → 10
+    reuse = learner._next_at_root(data)
+    done = data["next", "done"].squeeze(-1)
+    assert not reuse[:, -1].any() and not (reuse & done).any() and not reuse[1, 9]
+    assert reuse.sum() == data.numel() - done.sum() - 2 - 1 + done[:, -1].sum()
+    with torch.no_grad():
+        learner._values(data)
+        nxt = data["next"]
+        direct = learner.critic.module(*(nxt.get(k) for k in OBS_KEYS))
+    torch.testing.assert_close(nxt["state_value"], direct, atol=1e-5, rtol=0)

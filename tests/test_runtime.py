@@ -108,6 +108,23 @@ def test_actor_waits_for_new_weights_after_frames_ahead_steps(tfm):
     assert actor.steps > stopped
 
 
+def test_a_released_actor_takes_one_more_share_with_the_weights_it_holds(tfm):
+    """`release` (what the process loop calls after RELEASE_AFTER s throttled with no newer weights): another
+    frames_ahead steps with the same version, then throttled again."""
+    actor = make_local_actor(tfm, "a0", lambda m: None, n_envs=2, segment=4, version=0)
+    actor.frames_ahead = 10
+    for _ in range(200):
+        actor.step(timeout=0.0)
+    stopped = actor.steps
+    assert actor.throttled
+    actor.release()
+    assert not actor.throttled
+    for _ in range(200):
+        actor.step(timeout=0.0)
+    assert actor.throttled and stopped + 10 <= actor.steps <= stopped + 10 + 2 and actor.releases == 1
+    assert actor.version == 0
+
+
 def test_rollouts_arrive_once_in_per_actor_order(zenoh_hub, run_name, tfm):
     inbox = Inbox()
     with open_session(zenoh_hub) as learner_bus:
