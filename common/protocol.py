@@ -495,7 +495,8 @@ METRIC_NAMES: dict[str, tuple[frozenset, tuple[str, ...]]] = {
         "train_steps_s", "steady_steps", "steady_s"}), ("refused_",)),
     "actor": (frozenset({
         "env_steps", "env_steps_s", "episodes_s", "segments_s", "feasibility_requests_s", "inferences_s",
-        "infer_share", "version", "in_flight", "pool_pending", "incarnation", "discarded_frames"}),
+        "infer_share", "version", "in_flight", "pool_pending", "incarnation", "discarded_frames",
+        "throttle_releases"}),
         ("refused_", "dispatcher_")),
     "worker": (frozenset({
         "served", "errors", "rejected_busy", "window", "window_served", "window_errors", "busy_fraction",
