@@ -404,8 +404,9 @@ class PPOConfig:
     """How an epoch is cut into minibatches. "frames" (the reference): a random permutation of all frames.
     "rows": a random permutation of the batch's rows (an env's consecutive frames, as recurrent PPO does), so a
     minibatch holds few episodes and so few distinct pile fields; the learner's cost is the GAT over those fields,
-    so this makes an update several times cheaper once episodes get short (bench.learner --minibatch-by rows).
-    Its effect on learning is not measured yet; "frames" stays the default."""
+    so this makes an update several times cheaper once episodes get short (bench.learner --minibatch-by frames
+    for the comparison). "rows" is the shipped recipe's (PRESETS["shipped"], every shipped policy was trained with
+    it); "frames" stays the dataclass default, the reference's."""
     seed: int = 0
     """Seeds the learner's minibatch generator and, at construction, torch's global RNG (network init)."""
 
