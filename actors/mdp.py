@@ -275,13 +275,10 @@ class PileMDP:
         )  # fmt: skip
         return Proposal(request, com, euler, picks, repaired is not None, relanded)
 
-    def _candidates_inside(self, terrain: Terrain, legs, com, euler) -> tuple[np.ndarray, np.ndarray]:
-        """The n_p candidates of each swing leg at a pose and whether each lies inside the leg's box there."""
-        return self._candidates_ranked(terrain, legs, com, euler)[:2]
-
     def _candidates_ranked(self, terrain: Terrain, legs, com, euler):
-        """`_candidates_inside` and the ranking (`_ranked`) it cut them from, which `_candidates_intended` reuses
-        at the same pose. With the box metric the ranking's metric is the in-box test (Hexapod.reachable)."""
+        """The n_p candidates of each swing leg at a pose, whether each lies inside the leg's box there, and the
+        ranking (`_ranked`) they were cut from, which `_candidates_intended` reuses at the same pose. With the box
+        metric the ranking's metric is the in-box test (Hexapod.reachable)."""
         n_p = self.cfg.n_candidates
         ranked = idx, metric = self._ranked(terrain, legs, com, euler, n_p)
         cands = idx[:, :n_p]

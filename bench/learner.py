@@ -26,13 +26,13 @@ from dataclasses import asdict  # noqa: E402
 
 import torch  # noqa: E402
 
-from common.config import PRESETS, PolicyConfig, PPOConfig, piles_arg  # noqa: E402
+from common.config import PRESETS, PolicyConfig, PPOConfig, parse_overrides, piles_arg  # noqa: E402
 from common.policy import make_actor  # noqa: E402
 from learner.ppo import PPOLearner, count_fields  # noqa: E402
 from learner.synthetic import synthetic_batch  # noqa: E402
 
 
-SHIPPED_PPO = dict(o[len("ppo."):].split("=") for o in PRESETS["shipped"]["overrides"] if o.startswith("ppo."))
+SHIPPED_PPO = parse_overrides(PRESETS["shipped"]["overrides"])["ppo"]
 """The shipped recipe's PPO settings (common.config.PRESETS): the bench's defaults."""
 
 
@@ -45,7 +45,7 @@ def main(argv=None) -> dict:
     p.add_argument("--piles", type=piles_arg, default=(400, 500, 600),
                    help="Np, or several (each episode draws one; default 400,500,600, the shipped recipe's)")
     p.add_argument("--updates", type=int, default=3, help="timed updates (after one warm-up)")
-    p.add_argument("--epochs", type=int, default=int(SHIPPED_PPO["ppo_epochs"]),
+    p.add_argument("--epochs", type=int, default=SHIPPED_PPO["ppo_epochs"],
                    help="PPOConfig.ppo_epochs (default %(default)s, the shipped recipe's)")
     p.add_argument("--mini-batch", type=int, default=None, help="override PPOConfig.mini_batch_size")
     p.add_argument("--minibatch-by", default=SHIPPED_PPO["minibatch_by"], choices=["frames", "rows"],

@@ -193,7 +193,7 @@ def test_a_landing_for_a_boxed_in_body_frees_the_next_step():
         if np.linalg.norm(p.com - s.com) >= STALL_MOVE:
             continue
         terrain = s.episode.terrain
-        cands, inside = mdp._candidates_inside(terrain, s.swing_legs, p.com, p.euler)
+        cands, inside, _ = mdp._candidates_ranked(terrain, s.swing_legs, p.com, p.euler)
         options = [c[i] for c, i in zip(cands, inside)]
         landing = mdp.reach.best_landing(terrain, s, p.com, p.euler, options, action[:2])
         if landing is None:
@@ -239,7 +239,7 @@ def test_best_landing_is_the_best_of_every_landing_tried_one_by_one():
     checked = 0
     for s, p in proposals[::4]:
         terrain = s.episode.terrain
-        cands, inside = mdp._candidates_inside(terrain, s.swing_legs, p.com, p.euler)
+        cands, inside, _ = mdp._candidates_ranked(terrain, s.swing_legs, p.com, p.euler)
         options = [c[i] if i.any() else c[:1] for c, i in zip(cands, inside)]
         got = mdp.reach.best_landing(terrain, s, p.com, p.euler, options, action[:2])
         landings = [np.array(x) for x in itertools.product(*[o[:LANDING_OPTIONS] for o in options])]
