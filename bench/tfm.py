@@ -8,8 +8,9 @@ commits the fast verdict so the walk moves on after feasible steps (states are n
 that pass the endpoint check it also times, side by side in the same run, the certificate alone (`TFM.witness`)
 and the NLP alone (the fast mode with refutation and certificate off). Prints a human summary and, on the last
 line, one JSON object: `cert_share` and `refute_share` (shares of endpoint-passing requests the certificate and
-the refutation decide), `nlp_n` (how many the NLP still had to solve), `refuted_of_nlp_rejections` (share of the
-NLP's rejections the refutation decided without it), `cert_median_ms`, `check_median_ms` (the whole fast check),
+the refutation decide; `hop_share`: the part of the latter the hop bound decides), `nlp_n` (how many the NLP
+still had to solve), `refuted_of_nlp_rejections` (share of the NLP's rejections the refutation decided without
+it), `cert_median_ms`, `check_median_ms` (the whole fast check),
 `nlp_median_ms` (the NLP alone), `speedup` = nlp / check, `cert_nlp_disagree` (fast vs NLP alone: 0 when the
 stages change no verdict), `false_feasible` and `agreement` against the reference mode. `--hard N` adds the same
 figures on N requests of `bench.requests.hard_requests` (short steps, CoM at the box limits, large attitude
@@ -100,7 +101,7 @@ def measure(req, fast: TFM, nlp_only: TFM, reference: TFM, mu=None) -> dict:
     res, ms = timed(fast.check, req, mu=mu)
     row = {"ms": ms, "reason": res.reason, "stage": res.stage, "feasible": res.feasible,
            "iterations": res.iterations, "ref_feasible": reference.check(req, mu=mu).feasible,
-           "duration": req.duration}
+           "duration": req.duration, "hop": res.stage is Stage.REFUTATION and res.message.startswith("box-limited")}
     if res.stage in (Stage.REFUTATION, Stage.CERTIFICATE, Stage.NLP):
         row["cert_ms"] = timed(fast.witness, req, mu)[1]
         nlp, row["nlp_ms"] = timed(nlp_only.check, req, mu=mu)
@@ -162,6 +163,7 @@ def summarise(rows: list[dict], build_s: float) -> dict:
         "valid_n": int(valid.sum()),
         "cert_share": float(cert.sum() / max(valid.sum(), 1)),
         "refute_share": float(refuted.sum() / max(valid.sum(), 1)),
+        "hop_share": float(sum(r["hop"] for r in rows) / max(valid.sum(), 1)),
         "cert_median_ms": percentile(cert_ms[valid], 50),
         "check_median_ms": check_median,
         "check_p95_ms": percentile(ms[valid], 95),
@@ -203,6 +205,7 @@ def print_human(rows: list[dict], s: dict, title: str) -> None:
     print(f"  all checks: median {s['median_ms']:.2f} ms, p95 {s['p95_ms']:.2f} ms")
     print(f"  endpoint check resolved {100 * s['pre_check_share']:.1f} % (median {s['pre_check_median_ms']:.3f} ms)")
     print(f"  {s['valid_n']} passed it: the refutation decided {100 * s['refute_share']:.1f} % "
+          f"(the hop bound {100 * s['hop_share']:.1f} %) "
           f"({100 * s['refuted_of_nlp_rejections']:.0f} % of the NLP's rejections), the NLP {s['nlp_n']}, "
           f"the certificate {100 * s['cert_share']:.1f} % "
           f"(certificate alone {s['cert_median_ms']:.3f} ms median); whole check median {s['check_median_ms']:.2f} ms, "
@@ -239,7 +242,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     robot = bench_robot(args)
     fast = TFM(robot, mode="fast")
-    nlp_only = TFM(robot, TFMConfig(certificate=False, refutation=False))
+    nlp_only = TFM(robot, TFMConfig(certificate=False, refutation=False, hop_bound=False))
     reference = TFM(robot, mode="reference")
     rows = []
     for i, kind in enumerate(KINDS):

@@ -162,6 +162,12 @@ class TFMConfig:
     cones let the CoM move in one rest-to-rest step; a move beyond it is infeasible without a solve
     (feasibility_workers/refutation.py). It says "infeasible" only where no point can pass the NLP's rows, so
     verdicts do not change; it never fires at the default robot (its bound there is ~0.55 m)."""
+    hop_bound: bool = True
+    """Run the hop bound before the NLP (fast mode, on the workers: after the certificate's path LPs): a small LP
+    with a numpy-checked dual bound proving that no CoM path under the stance boxes' ceiling meets the friction
+    cones (feasibility_workers/hop.py). Like the refutation it says "infeasible" only where no point can pass the
+    NLP's rows; in the dynamic regime it decides ~70 % of the requests the NLP would reject at its iteration cap,
+    for ~4 ms each."""
     reference_max_iter: int = 3000
     """Iteration cap of the reference mode used to validate the fast mode."""
     reference_tol: float = 1e-10

@@ -15,7 +15,7 @@ objective plays no part in the verdict. This module builds one candidate point p
   the torque Σ (p_i − r_k) × f_i the three stance feet must produce.
 - **Forces.** 6 equations in 9 unknowns per interval: the least-norm solution (the minimiser of the NLP's own
   Σ |f|² for this path), and where it leaves a friction pyramid, a small LP over the 3-dimensional null space
-  that maximises the worst pyramid margin (HiGHS through CasADi's `conic`, no new dependency). Either way the
+  that maximises the worst pyramid margin (HiGHS through CasADi's `conic`, `feasibility_workers.lp`). Either way the
   equality rows hold to round-off.
 
 The candidate is then tested against the NLP's own rows (`TFM.g`, the same CasADi function, the same
@@ -52,6 +52,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from feasibility_workers.lp import SparseLP
 from feasibility_workers.tfm import CLOSED_FORM, euler_rate_matrix, rotation
 
 N_ROWS = 15
@@ -155,7 +156,7 @@ class Certifier:
             self._buf.set_arg(i, memoryview(a))
         for i, a in enumerate((self._z, self._viol, self._slack)):
             self._buf.set_res(i, memoryview(a))
-        self._lp, self._path = {}, None  # built on first use (the force LPs: one per number of intervals)
+        self._path, self._forces_lp = SparseLP("certificate_path"), SparseLP("certificate_forces")
 
     def _build(self) -> ca.Function:
         """(p, q, a) → (z, violation, slack): the candidate whose CoM passes through r_0 + q_k and whose attitude
@@ -358,13 +359,10 @@ class Certifier:
                     rows.append(row)
                     lo.append(-1.0 + PATH_BOX_MARGIN - const)
                     hi.append(1.0 - PATH_BOX_MARGIN - const)
-            a_mat = np.vstack(rows)
-            if self._path is None:
-                self._path = ca.conic("certificate_path", "highs", {"a": ca.Sparsity.dense(*a_mat.shape)},
-                                      {"highs": {"output_flag": False}, "error_on_fail": False})
-            sol = self._path(g=cost, a=a_mat, lba=np.concatenate(lo), uba=np.concatenate(hi), lbx=lbx, ubx=ubx)
+            sol = self._path(np.vstack(rows), g=cost, lba=np.concatenate(lo), uba=np.concatenate(hi), lbx=lbx,
+                             ubx=ubx)
             x = np.asarray(sol["x"]).ravel()
-            if not (self._path.stats()["success"] and np.all(np.isfinite(x)) and x[ti] >= 0.0):
+            if not (self._path.succeeded() and np.all(np.isfinite(x)) and x[ti] >= 0.0):
                 return None
             nodes = off0 + np.stack([sel[c] @ x for c in range(6)], axis=1)
         return nodes[1:n, 0:3], nodes[1:n, 3:6]
@@ -398,13 +396,10 @@ class Certifier:
         for j in range(k):
             lhs[N_ROWS * j : N_ROWS * (j + 1), 3 * j : 3 * j + 3] = m @ null[j]
         lhs[:, -1] = -1.0
-        if k not in self._lp:
-            self._lp[k] = ca.conic(f"certificate_lp{k}", "highs", {"a": ca.Sparsity.dense(*lhs.shape)},
-                                   {"highs": {"output_flag": False}, "error_on_fail": False})
         cost = np.zeros(3 * k + 1)
         cost[-1] = -1.0
-        sol = self._lp[k](g=cost, a=lhs, lba=-(u0 @ m.T).ravel(), uba=np.inf,
-                          lbx=np.r_[np.full(3 * k, -10.0), -np.inf], ubx=np.r_[np.full(3 * k, 10.0), 1.0])
+        sol = self._forces_lp(lhs, g=cost, lba=-(u0 @ m.T).ravel(), uba=np.inf,
+                              lbx=np.r_[np.full(3 * k, -10.0), -np.inf], ubx=np.r_[np.full(3 * k, 10.0), 1.0])
         y = np.asarray(sol["x"]).ravel()
         if not np.all(np.isfinite(y)):
             return None

@@ -12,7 +12,10 @@ A request is decided in four stages, cheapest first:
    The certificate (`feasibility_workers.certificate`, ~0.3 ms): a point of the NLP's own decision vector built in
    closed form (or, where friction binds, by a small LP over the path, a few ms, on the workers) and tested
    against the NLP's own constraint rows and bounds. If it passes, it is a witness and the
-   transition is feasible without a solve; if not, it proves nothing and stage 4 decides.
+   transition is feasible without a solve; if not, it proves nothing and the next stage decides.
+   The hop bound (`feasibility_workers.hop`, ~4 ms, on the workers, after the certificate): an LP proving that
+   no CoM path under the stance boxes' ceiling meets the friction cones; "infeasible" without a solve, or
+   nothing.
 4. The NLP: direct multiple shooting of the single-rigid-body dynamics (eqs. 8–10) with explicit Euler over N
    intervals, stance boxes along the horizon (eq. 7), unilateral forces (eq. 11) and linearised friction cones
    (eq. 12), minimising Σ dt |f|² (eq. 6). It is built once per `TFM` and solved with new parameters per call.
@@ -290,8 +293,9 @@ class TFM:
 
     (w) can only add "feasible" verdicts that come with a witness in hand. Between (a) and (w) the refutation
     stage (tfm_cfg.refutation, fast mode only) may say "infeasible" (reason DYNAMICS) when a closed-form bound
-    shows that no point satisfies the NLP's rows within check_tol, i.e. when (b)+(c) cannot hold; it adds no
-    verdict the rule would not give. The result's `stage` says which stage decided and, for (w), `margin` the
+    shows that no point satisfies the NLP's rows within check_tol, i.e. when (b)+(c) cannot hold, and so may the
+    hop bound (tfm_cfg.hop_bound) between (w) and (b), by an LP whose dual bound is checked in numpy; neither adds
+    a verdict the rule would not give. The result's `stage` says which stage decided and, for (w), `margin` the
     witness's smallest slack.
 
     mode "fast": the training settings (max_iter, tol, max_cpu_time, max_wall_time from TFMConfig), refutation and
@@ -316,11 +320,15 @@ class TFM:
         self._success = (_SUCCESS_STATUS,) if mode == "fast" else (_SUCCESS_STATUS, _ACCEPTABLE_STATUS)
         self._lbg, self._ubg, self._lbz, self._ubz = None, None, None, None
         self._solver, self._g_fun = self._build()
-        self.certifier = None
+        self.certifier, self.hop = None, None
         if self.cfg.certificate and mode == "fast":
             from feasibility_workers.certificate import Certifier
 
             self.certifier = Certifier(self)
+        if self.cfg.hop_bound and mode == "fast":
+            from feasibility_workers.hop import HopBound
+
+            self.hop = HopBound(self)
         self.build_s = time.perf_counter() - t0
 
     def on_field(self, bounds) -> "TFM":
@@ -489,6 +497,8 @@ class TFM:
         if result is None:
             result = self._certify(request, mu, with_trajectory)
         if result is None:
+            result = self._hop(request, mu)
+        if result is None:
             result = self._solve(request, with_trajectory, mu)
         result.solve_time = time.perf_counter() - t0
         return result
@@ -509,6 +519,14 @@ class TFM:
         cfg = self.robot.cfg
         why = refute(request, cfg.friction if mu is None else mu, self.cfg.n_intervals, cfg.gravity,
                      self.cfg.check_tol)
+        return None if why is None else FeasibilityResult(False, Reason.DYNAMICS, message=why,
+                                                          stage=Stage.REFUTATION)
+
+    def _hop(self, request: TransitionRequest, mu: float | None) -> FeasibilityResult | None:
+        """The hop bound's rejection (stage REFUTATION) of a request no witness was found for, or None."""
+        if self.hop is None:
+            return None
+        why = self.hop.refute(request, self.robot.cfg.friction if mu is None else mu)
         return None if why is None else FeasibilityResult(False, Reason.DYNAMICS, message=why,
                                                           stage=Stage.REFUTATION)
 

@@ -64,7 +64,7 @@ def test_a_stance_foot_keeps_one_box_for_the_whole_transition(three):
     assert endpoint_check(Hexapod(), req) is Reason.KINEMATIC_START
     centres, halves = stance_boxes(three, req)
     np.testing.assert_allclose(halves, three.box_rows(legs, [1, 1, 1])[1])
-    tfm = TFM(RobotConfig(box_count=3), TFMConfig(certificate=False, refutation=False, **UNCAPPED))
+    tfm = TFM(RobotConfig(box_count=3), TFMConfig(certificate=False, refutation=False, hop_bound=False, **UNCAPPED))
     result = tfm.check(req, with_trajectory=True)
     assert result.feasible, result
     xs, us = result.trajectory["x"], result.trajectory["f"] / (tfm.robot.cfg.mass * tfm.robot.cfg.gravity)

@@ -363,7 +363,7 @@ def test_recorded_requests_are_what_actors_send(tfm):
 def test_regime_requests_are_left_to_the_pool():
     """bench.pool --regime dynamic replays that regime's MDP proposals which the actors' stages (refutation, the
     closed-form certificate profiles) leave undecided: each has the regime's step duration, and the pool decides
-    it by a path LP's witness ("path", "tilt") or an NLP solve."""
+    it by a path LP's witness ("path", "tilt"), the hop bound or an NLP solve."""
     from bench.requests import nlp_requests
     from common.config import regime_robot
     from common.transition import Stage
@@ -375,8 +375,9 @@ def test_regime_requests_are_left_to_the_pool():
     assert len(reqs) == 6 and all(r.duration == robot.step_duration for r in reqs)
     assert all(tfm.kinematic_check(r).feasible and tfm.pre_decide(r) is None for r in reqs)
     for r in reqs:
-        stage = tfm.check(r).stage
-        assert stage is Stage.NLP or (stage is Stage.CERTIFICATE and tfm.witness(r).profile in ("path", "tilt"))
+        res = tfm.check(r)
+        assert (res.stage is Stage.NLP or (res.stage is Stage.CERTIFICATE and tfm.witness(r).profile in ("path", "tilt"))
+                or (res.stage is Stage.REFUTATION and res.message.startswith("box-limited hop"))), res.message
 
 
 def test_malformed_and_oversize_queries_do_not_wait_behind_solves(zenoh_hub, run_name, tfm, requests):

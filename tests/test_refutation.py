@@ -57,7 +57,8 @@ def test_every_refuted_request_is_infeasible_for_the_reference_nlp(fast_dynamic,
             continue
         assert res.feasible == ref.feasible, (res.stage, res.message, ref.message)
         if res.stage is Stage.REFUTATION:
-            assert res.reason is Reason.DYNAMICS and res.iterations == 0 and "friction bound" in res.message
+            assert res.reason is Reason.DYNAMICS and res.iterations == 0
+            assert res.message.startswith(("friction bound", "box-limited hop")), res.message
         rejected_by_nlp += res.stage is Stage.NLP and not res.feasible
     refuted = stages.get(Stage.REFUTATION, 0)
     assert refuted >= 20 and refuted >= 4 * rejected_by_nlp, stages
@@ -95,6 +96,6 @@ def test_refuted_steps_are_decided_before_the_pool(fast_dynamic, monkeypatch):
         assert (res.feasible, res.reason, res.stage) == (False, Reason.DYNAMICS, Stage.REFUTATION)
         assert res.solve_time > 0
     assert fast_dynamic.check(req).stage is Stage.REFUTATION
-    off = TFM(DYNAMIC, TFMConfig(refutation=False, certificate=False))
+    off = TFM(DYNAMIC, TFMConfig(refutation=False, certificate=False, hop_bound=False))
     assert off.pre_decide(req) is None
     assert off.check(req).stage is Stage.NLP

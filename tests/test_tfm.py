@@ -26,7 +26,7 @@ G = 9.81
 def nlp_only() -> TFM:
     """The fast mode without the refutation and certificate stages (and without time caps, as `fast`): every
     kinematically valid request is solved."""
-    return TFM(tfm_cfg=TFMConfig(certificate=False, refutation=False, **UNCAPPED), mode="fast")
+    return TFM(tfm_cfg=TFMConfig(certificate=False, refutation=False, hop_bound=False, **UNCAPPED), mode="fast")
 
 
 @pytest.fixture(scope="module")
