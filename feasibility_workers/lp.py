@@ -15,7 +15,7 @@ MAX_PATTERNS = 32
 """Solvers kept per `SparseLP`; beyond that the oldest is dropped (a pattern per request would mean the caller
 builds matrices with value-dependent zeros at random, which none does)."""
 
-OPTIONS = {"highs": {"output_flag": False, "presolve": "off"}, "error_on_fail": False}
+OPTIONS = {"highs": {"output_flag": False, "presolve": "off", "simplex_scale_strategy": 0}, "error_on_fail": False}
 
 
 class SparseLP:
