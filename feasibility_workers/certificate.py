@@ -47,6 +47,7 @@ leave ~5 % of the endpoint-passing requests to the NLP, about half of them infea
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import casadi as ca
@@ -71,6 +72,16 @@ def profiles(n: int) -> dict[str, np.ndarray]:
 
 PROFILES = CLOSED_FORM + ("path", "tilt")
 """The witness candidates, in the order they are tried (module docstring)."""
+
+REACH = {"sine": 2 / np.pi ** 2, "triangle": 0.25}
+"""The largest move along x or y (in units of μ g T²) the straight-line profiles can make within the net force's
+friction pyramid on flat ground: the sine's peak acceleration is π²/2 Δ/T², the triangle's 4 Δ/T². A profile is
+not tried for a move beyond REACH_MARGIN × its reach (`Certifier.witness`): where to try, not a verdict. On 522
+recorded dynamic-regime requests no sine witness exists beyond 0.45 of the friction bound and no triangle one
+beyond 0.55 (the bound is 0.45 μ g T², so these are the reaches), and the pool's requests are mostly beyond both
+(median 0.77)."""
+
+REACH_MARGIN = 1.05
 
 HOP_MARGIN = 1.1
 """The hop pushes this much harder than the move's horizontal push strictly needs (room for the torques)."""
@@ -235,8 +246,10 @@ class Certifier:
         within check_tol, or None."""
         tol = self.tfm.cfg.check_tol
         self._p[:] = self.tfm.parameters(request, mu)
+        move = np.abs(np.asarray(request.com1, float)[:2] - np.asarray(request.com0, float)[:2]).max()
+        scale = max(mu, 1e-12) * self.tfm.robot.cfg.gravity * float(request.duration) ** 2
         for name in profiles or PROFILES:
-            if not self._set_path(request, mu, name):
+            if move > REACH_MARGIN * REACH.get(name, math.inf) * scale or not self._set_path(request, mu, name):
                 continue
             self._eval()
             violation, slack = float(self._viol[0]), float(self._slack[0])
