@@ -167,7 +167,7 @@ class TFMConfig:
     with a numpy-checked dual bound proving that no CoM path under the stance boxes' ceiling meets the friction
     cones (feasibility_workers/hop.py). Like the refutation it says "infeasible" only where no point can pass the
     NLP's rows; in the dynamic regime it decides ~70 % of the requests the NLP would reject at its iteration cap,
-    for ~4 ms each."""
+    for ~5 ms each."""
     reference_max_iter: int = 3000
     """Iteration cap of the reference mode used to validate the fast mode."""
     reference_tol: float = 1e-10

@@ -15,8 +15,8 @@ objective plays no part in the verdict. This module builds one candidate point p
   the torque Σ (p_i − r_k) × f_i the three stance feet must produce.
 - **Forces.** 6 equations in 9 unknowns per interval: the least-norm solution (the minimiser of the NLP's own
   Σ |f|² for this path), and where it leaves a friction pyramid, a small LP over the 3-dimensional null space
-  that maximises the worst pyramid margin (HiGHS through CasADi's `conic`, `feasibility_workers.lp`). Either way the
-  equality rows hold to round-off.
+  that maximises the worst pyramid margin (HiGHS through CasADi's `conic`, `feasibility_workers.lp`). Either
+  way the equality rows hold to round-off.
 
 The candidate is then tested against the NLP's own rows (`TFM.g`, the same CasADi function, the same
 lbg/ubg/lbz/ubz and `check_tol`). A point that passes is a witness and the transition is feasible; one that fails
@@ -82,6 +82,7 @@ beyond 0.55 (the bound is 0.45 μ g T², so these are the reaches), and the pool
 (median 0.77)."""
 
 REACH_MARGIN = 1.05
+"""Room beyond `REACH` for the discretisation (explicit Euler, N intervals) and a vertical move's extra support."""
 
 HOP_MARGIN = 1.1
 """The hop pushes this much harder than the move's horizontal push strictly needs (room for the torques)."""

@@ -45,20 +45,22 @@ from feasibility_workers.lp import SparseLP
 from feasibility_workers.refutation import friction_reach
 from feasibility_workers.tfm import stance_boxes
 
-HEIGHT_LEVELS = 7
+HEIGHT_LEVELS = 5
 """Bisections of the attitude cells in `support_height` after the first 8 × 8 grid per hemisphere: cells end
-~3e-4 wide in e, an over-estimate below ~0.05 mm."""
+~1e-3 wide in e, a ceiling at most ~0.1 mm above the true one (0.06 mm median on recorded requests; 7 levels:
+0.01 mm, the same refutations, 30 % more time)."""
 
 FROM_REACH = 0.5
 """The stage runs only on moves (along x or y) beyond this fraction of the friction bound
 (`feasibility_workers.refutation.friction_reach`); shorter ones need no hop (the certificate's triangle profile
 moves 0.55 of the bound with no vertical motion). Where to run, not a verdict: in the dynamic regime every
-request it refuted moved ≥ 0.67 of the bound (112 of 1,000 pool requests), and at the default robot (bound
+request it refuted moved ≥ 0.67 of the bound (112 of 900 pool requests), and at the default robot (bound
 ~0.55 m) it never runs."""
 
 REFUTE_MIN = 1e-9
 """The proven lower bound on t* that refutes (in the rows' units: m, m/s, m g); far above numpy's round-off on
-this LP, far below any t* of a request the stage refutes (1e-6 to 1e-2)."""
+this LP, far below the bounds that refute (1e-4 to 1e-2 on 112 refuted requests; the others prove ≤ 0)."""
+
 
 def excursion(duration: float, mu: float, n: int, gravity: float, tol: float) -> float:
     """How far (m) any point of the NLP's translational, friction and f_z rows (within `tol`) lets a CoM node stray

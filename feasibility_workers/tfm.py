@@ -13,7 +13,7 @@ A request is decided in four stages, cheapest first:
    closed form (or, where friction binds, by a small LP over the path, a few ms, on the workers) and tested
    against the NLP's own constraint rows and bounds. If it passes, it is a witness and the
    transition is feasible without a solve; if not, it proves nothing and the next stage decides.
-   The hop bound (`feasibility_workers.hop`, ~4 ms, on the workers, after the certificate): an LP proving that
+   The hop bound (`feasibility_workers.hop`, ~5 ms, on the workers, after the certificate): an LP proving that
    no CoM path under the stance boxes' ceiling meets the friction cones; "infeasible" without a solve, or
    nothing.
 4. The NLP: direct multiple shooting of the single-rigid-body dynamics (eqs. 8–10) with explicit Euler over N
