@@ -74,7 +74,7 @@ def test_the_certificate_never_says_infeasible(fast):
     com = np.array([0.6, 0.6, 0.12])
     req = _request(robot, com, com + [0.03, 0.0, 0.0], duration=0.05)
     assert endpoint_check(robot, req) is None and fast.witness(req) is None
-    res = TFM(tfm_cfg=TFMConfig(refutation=False)).check(req)  # (the refutation stage would decide it first)
+    res = TFM(tfm_cfg=TFMConfig(refutation=False, hop_bound=False)).check(req)  # (either would decide it first)
     assert res.stage is Stage.NLP and res.reason is Reason.DYNAMICS and res.margin is None
     assert TFM(tfm_cfg=TFMConfig(certificate=False)).witness(req) is None  # the stage can be switched off
 
