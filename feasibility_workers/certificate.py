@@ -35,14 +35,18 @@ weight the coast leaves unsupported) is the least the move needs (`hop_depth`).
 
 Where friction binds, the hop's rise is what the stance boxes stop (their vertical half-size is ~19 mm): in the
 dynamic regime the NLP decided 15–27 % of the training steps, ~85 % of them feasible, with moves at 0.45–0.98 of
-the friction bound. The last two profiles find such paths with a small LP (`Certifier._path_lp`, HiGHS): "path"
-chooses the CoM nodes (each axis its own timing, any lift) that maximise the net force's friction margin under the
-stance boxes, with the attitude on the sine profile (so the boxes are linear in the nodes); "tilt" chooses the
-attitude nodes as well, with the boxes linearised in the attitude about the previous iterate (two iterations) and
-the attitude's acceleration limited by the support, as the NLP's solutions tilt the body to keep the feet in their
-boxes during the rise. Either way the forces are then distributed over the feet as above and every row is tested
-exactly, so a linearisation error can cost a witness, never a verdict. On the regime's recorded proposals they
-leave ~5 % of the endpoint-passing requests to the NLP, about half of them infeasible (tests/test_certificate.py).
+the friction bound. The last three profiles (`PATH_PROFILES`) find such paths with a small LP
+(`Certifier._path_lp`, HiGHS): "path" chooses the CoM nodes (each axis its own timing, any lift) that maximise the
+net force's friction margin under the stance boxes, with the attitude on the sine profile (so the boxes are
+linear in the nodes); "tilt" chooses the attitude nodes as well, with the boxes linearised in the attitude about
+the previous iterate (two iterations) and the attitude's acceleration limited by the support, as the NLP's
+solutions tilt the body to keep the feet in their boxes during the rise; "torque" (issue 29, second stop) adds
+the three feet's forces as variables, each in its own pyramid, summing to the net force and producing the torque
+the rotational rows demand of the attitude path (linearised about the iterate, two iterations): what "tilt"'s
+candidates failed on (their forces could not be spread over the feet within the pyramids). Either way the forces
+are then distributed over the feet as above and every row is tested exactly, so a linearisation error can cost a
+witness, never a verdict. On the regime's requests that "path" and "tilt" leave, "torque" certifies 105 of the
+110 the reference finds feasible (tests/test_certificate.py: the regime's recorded proposals).
 """
 
 from __future__ import annotations
@@ -70,7 +74,10 @@ def profiles(n: int) -> dict[str, np.ndarray]:
             (("sine", sine), ("triangle", tri), ("hop", coast))}
 
 
-PROFILES = CLOSED_FORM + ("path", "tilt")
+PATH_PROFILES = ("path", "tilt", "torque")
+"""The profiles whose path comes from an LP (`Certifier._path_lp`): what the workers try after `CLOSED_FORM`."""
+
+PROFILES = CLOSED_FORM + PATH_PROFILES
 """The witness candidates, in the order they are tried (module docstring)."""
 
 REACH = {"sine": 2 / np.pi ** 2, "triangle": 0.25}
@@ -208,8 +215,8 @@ class Certifier:
     def _set_path(self, request, mu: float, profile: str) -> bool:
         """Load the path of one profile into the buffers (p must be loaded); False if the profile has none here
         (a hop for a move that needs none, a path LP without a solution)."""
-        if profile in ("path", "tilt"):
-            nodes = self._path_lp(request, mu, tilt=profile == "tilt")
+        if profile in PATH_PROFILES:
+            nodes = self._path_lp(request, mu, profile)
             if nodes is None:
                 return False
             self._q[:], self._a[:] = nodes[0].ravel(), nodes[1].ravel()
@@ -286,7 +293,7 @@ class Certifier:
         return bool(np.all(np.isfinite(z)) and np.all(g[other] <= ubg[other] + tol)
                     and np.all(g[other] >= lbg[other] - tol))
 
-    def _path_lp(self, request, mu: float, tilt: bool) -> tuple[np.ndarray, np.ndarray] | None:
+    def _path_lp(self, request, mu: float, mode: str) -> tuple[np.ndarray, np.ndarray] | None:
         """The "path" profile: interior CoM and attitude nodes (each (N − 1, 3), relative to the start pose) chosen
         by a small LP, or None where it finds no path with a non-negative friction margin.
 
@@ -301,7 +308,9 @@ class Certifier:
         linearisation can cost a witness, never a verdict."""
         n, p, L = self.n, self._p, self.tfm.layout
         m = n - 2
-        nx = 6 * m + 1 + 3 * n  # nodes, t, and |θ''| per interval and axis (the tilt's cost)
+        tilt, torque = mode != "path", mode == "torque"
+        fi = 6 * m + 1 + 3 * n  # nodes, t, and |θ''| per interval and axis (the tilt's cost); then the feet's forces
+        nx = fi + (9 * n if torque else 0)
         g, dt = self.tfm.robot.cfg.gravity, float(request.duration) / n
         x0, xT = p[L.p_x0], p[L.p_xT]
         move = np.concatenate([xT[0:3] - x0[0:3], xT[6:9] - x0[6:9]])  # (6,) CoM, then attitude
@@ -334,9 +343,27 @@ class Certifier:
             epi = np.zeros((n, nx))
             epi[:, ti + 1 + j * n : ti + 1 + (j + 1) * n] = np.eye(n)
             for sign in (1.0, -1.0):
-                rows += [sign * acc[c] - turn * uz, sign * acc[c] - epi]
-                lo += [np.full(n, -np.inf)] * 2
-                hi += [turn * uz0 - sign * acc0[:, c], -sign * acc0[:, c]]
+                if not torque:  # (with the feet's forces, the torque rows limit the turn)
+                    rows.append(sign * acc[c] - turn * uz)
+                    lo.append(np.full(n, -np.inf))
+                    hi.append(turn * uz0 - sign * acc0[:, c])
+                rows.append(sign * acc[c] - epi)
+                lo.append(np.full(n, -np.inf))
+                hi.append(-sign * acc0[:, c])
+        if torque:  # Σ_i u_{k,i} = U_k, and each foot's pyramid with margin t
+            force = np.zeros((n, 3, 3, nx))  # [k, i, c]: selects u_{k,i,c}
+            for k in range(n):
+                for i in range(3):
+                    force[k, i, :, fi + 9 * k + 3 * i : fi + 9 * k + 3 * i + 3] = np.eye(3)
+            for c in range(3):
+                rows.append(force[:, :, c].sum(axis=1) - acc[c])
+                lo.append(acc0[:, c] + (c == 2))
+                hi.append(acc0[:, c] + (c == 2))
+            for c in (0, 1):
+                for sign in (1.0, -1.0):
+                    rows.append((sign * force[:, :, c] - mu * force[:, :, 2] + tcol).reshape(3 * n, nx))
+                    lo.append(np.full(3 * n, -np.inf))
+                    hi.append(np.zeros(3 * n))
         fixed = (np.vstack(rows), np.concatenate(lo), np.concatenate(hi))
         feet = p[L.p_feet].reshape(3, 3)
         centers, halves = p[L.p_centers].reshape(3, 3), p[L.p_halves].reshape(3, 3)
@@ -344,9 +371,9 @@ class Certifier:
         sigma = np.concatenate([[0.0], np.cumsum(self.profiles["sine"])])[:, None]
         nodes = sigma * move  # (N + 1, 6): the first linearisation point, the sine profile
         lbx = np.concatenate([np.repeat(np.minimum(move, 0.0) - np.abs(move) - PATH_ROOM, m), [-np.inf],
-                              np.zeros(3 * n)])
+                              np.zeros(3 * n), np.tile([-np.inf, -np.inf, 0.0], 3 * n if torque else 0)])
         ubx = np.concatenate([np.repeat(np.maximum(move, 0.0) + np.abs(move) + PATH_ROOM, m), [1.0],
-                              np.full(3 * n, np.inf)])
+                              np.full(3 * n, np.inf), np.full(9 * n if torque else 0, np.inf)])
         if not tilt:  # the attitude follows the sine profile: the boxes are linear in the CoM nodes, no iteration
             lbx[3 * m : 6 * m] = ubx[3 * m : 6 * m] = nodes[2:n, 3:6].T.ravel()
         cost = -tcol
@@ -373,6 +400,8 @@ class Certifier:
                     rows.append(row)
                     lo.append(-1.0 + PATH_BOX_MARGIN - const)
                     hi.append(1.0 - PATH_BOX_MARGIN - const)
+            if torque:
+                self._torque_rows(request, nodes, sel, off0, force, dt, rows, lo, hi)
             sol = self._path(np.vstack(rows), g=cost, lba=np.concatenate(lo), uba=np.concatenate(hi), lbx=lbx,
                              ubx=ubx)
             x = np.asarray(sol["x"]).ravel()
@@ -380,6 +409,31 @@ class Certifier:
                 return None
             nodes = off0 + np.stack([sel[c] @ x for c in range(6)], axis=1)
         return nodes[1:n, 0:3], nodes[1:n, 3:6]
+
+    def _torque_rows(self, request, nodes, sel, off0, force, dt: float, rows, lo, hi) -> None:
+        """The "torque" profile's rotational rows, linearised about the iterate `nodes`: per interval k,
+        Σ_i (p_i − r̄_k) × u_{k,i} = R(θ̄_k) (I α_k + ω̄_k × I ω̄_k) / (m g), with ω_k = E(θ̄_k) (θ_{k+1} − θ_k) / dt
+        (ω_N = 0: the target is at rest) and α_k = (ω_{k+1} − ω_k) / dt linear in the attitude nodes."""
+        n, p, L, cfg = self.n, self._p, self.tfm.layout, self.tfm.robot.cfg
+        x0 = p[L.p_x0]
+        feet = p[L.p_feet].reshape(3, 3)
+        inertia = np.asarray(cfg.inertia, float)
+        th = x0[6:9] + nodes[:, 3:6]  # (N + 1, 3)
+        rate = euler_rate_matrix(th[:n])  # (N, 3, 3)
+        att = np.stack([sel[3:6, j, :] for j in range(n + 1)])  # (N + 1, 3, nx): θ_j − θ_0 = off0 + att @ x
+        w_lin = np.concatenate([np.einsum("kab,kbx->kax", rate, att[1:] - att[:-1]) / dt, np.zeros((1, *att.shape[1:]))])
+        w_off = np.concatenate([np.einsum("kab,kb->ka", rate, off0[1:, 3:6] - off0[:-1, 3:6]) / dt, np.zeros((1, 3))])
+        w_bar = np.concatenate([np.einsum("kab,kb->ka", rate, nodes[1:, 3:6] - nodes[:-1, 3:6]) / dt, np.zeros((1, 3))])
+        rot = rotation(th[:n])  # (N, 3, 3)
+        mg = cfg.mass * cfg.gravity
+        for k in range(n):
+            lever = feet - (x0[0:3] + nodes[k, 0:3])
+            arm = sum(_skew(lever[i]) @ force[k, i] for i in range(3))  # (3, nx)
+            acc_lin = inertia[:, None] * (w_lin[k + 1] - w_lin[k]) / dt
+            acc_off = inertia * (w_off[k + 1] - w_off[k]) / dt + np.cross(w_bar[k], inertia * w_bar[k])
+            rows.append(arm - rot[k] @ acc_lin / mg)
+            lo.append(rot[k] @ acc_off / mg)
+            hi.append(rot[k] @ acc_off / mg)
 
     def _fix_forces(self, request, z: np.ndarray, mu: float) -> np.ndarray | None:
         """z with the forces of every interval that leaves a pyramid replaced by the null-space LP's, or None. An

@@ -15,6 +15,7 @@ from bench.requests import hard_requests, record_requests
 from common.config import TFMConfig, regime_robot
 from common.robot import TRIPODS, Hexapod
 from common.transition import Reason, Stage, TransitionRequest
+from feasibility_workers.certificate import PATH_PROFILES
 from feasibility_workers.tfm import TFM, endpoint_check
 
 MUS = (None, 0.2, 0.1)
@@ -120,7 +121,7 @@ def test_certificate_first_agrees_with_the_reference_on_every_request(fast, refe
 def test_the_regime_certificate_agrees_with_the_reference_on_every_request():
     """≥ 2,000 requests the pile MDP proposes in the dynamic regime (T = 0.12 s, μ = 0.15), where friction binds:
     the fast mode (refutation, the five certificate profiles, then the NLP) and the reference NLP give the same
-    verdict on every one, and the path LP's witnesses ("path", "tilt") are real feasible points of the NLP, which
+    verdict on every one, and the path LPs' witnesses ("path", "tilt", "torque") are real feasible points of the NLP, which
     the actors' stages (`TFM.pre_decide`, the closed-form profiles) leave to the pool. These
     are the profiles that took the regime's NLP share from ~20 % to ~5 % of the endpoint-passing steps. As in
     test_refutation, the fast NLP may stop at its iteration cap on a feasible request (conservative, never
@@ -135,7 +136,7 @@ def test_the_regime_certificate_agrees_with_the_reference_on_every_request():
         if res.stage is Stage.CERTIFICATE:
             w = fast.witness(req)
             profiles[w.profile] = profiles.get(w.profile, 0) + 1
-            if w.profile in ("path", "tilt"):  # a real witness, found on the pool: actors leave it to a worker
+            if w.profile in PATH_PROFILES:  # a real witness, found on the pool: actors leave it to a worker
                 assert_is_witness(fast, req, w)
                 assert fast.pre_decide(req) is None
         if res.feasible == ref.check(req).feasible:
@@ -148,7 +149,8 @@ def test_the_regime_certificate_agrees_with_the_reference_on_every_request():
           f"certificate profiles {profiles}, fast NLP at its cap on feasible requests: {capped}")
     assert not disagreements
     assert len(capped) <= 5
-    assert profiles.get("path", 0) >= 50 and profiles.get("tilt", 0) >= 30  # the path LP really decides here
+    assert profiles.get("path", 0) >= 50 and profiles.get("tilt", 0) >= 30  # the path LPs really decide here
+    assert profiles.get("torque", 0) >= 20  # and the torque rows find what the NLP used to solve
     assert stages.get(Stage.NLP, 0) <= 0.1 * len(requests)  # what is left for the NLP
     assert stages.get(Stage.REFUTATION, 0) >= 100
 

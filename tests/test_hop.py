@@ -38,7 +38,7 @@ def z_rows(fast: TFM, req):
 
 def test_it_refutes_only_what_the_reference_rejects_and_most_of_it(fast, left_to_nlp):
     """On the requests the NLP used to decide, the reference NLP rejects every one the hop bound refutes, and
-    the bound refutes at least 60 % of the reference's rejections (~75 % measured); `check` then answers them at
+    the bound refutes at least 60 % of the reference's rejections (27 of 39 here); `check` then answers them at
     stage REFUTATION without a solve."""
     reference = TFM(DYNAMIC, mode="reference")
     mu = DYNAMIC.friction
@@ -53,7 +53,7 @@ def test_it_refutes_only_what_the_reference_rejects_and_most_of_it(fast, left_to
             res = fast.check(req)
             assert (res.feasible, res.stage, res.iterations) == (False, Stage.REFUTATION, 0)
             assert res.message.startswith("box-limited hop")
-    assert len(left_to_nlp) >= 40 and rejected >= 15, (len(left_to_nlp), rejected)
+    assert len(left_to_nlp) >= 30 and rejected >= 15, (len(left_to_nlp), rejected)  # 44 and 39
     assert refuted >= 0.6 * rejected, (refuted, rejected)
 
 

@@ -363,10 +363,11 @@ def test_recorded_requests_are_what_actors_send(tfm):
 def test_regime_requests_are_left_to_the_pool():
     """bench.pool --regime dynamic replays that regime's MDP proposals which the actors' stages (refutation, the
     closed-form certificate profiles) leave undecided: each has the regime's step duration, and the pool decides
-    it by a path LP's witness ("path", "tilt"), the hop bound or an NLP solve."""
+    it by a path LP's witness ("path", "tilt", "torque"), the hop bound or an NLP solve."""
     from bench.requests import nlp_requests
     from common.config import regime_robot
     from common.transition import Stage
+    from feasibility_workers.certificate import PATH_PROFILES
     from feasibility_workers.tfm import TFM
 
     robot = regime_robot("dynamic")
@@ -376,7 +377,7 @@ def test_regime_requests_are_left_to_the_pool():
     assert all(tfm.kinematic_check(r).feasible and tfm.pre_decide(r) is None for r in reqs)
     for r in reqs:
         res = tfm.check(r)
-        assert (res.stage is Stage.NLP or (res.stage is Stage.CERTIFICATE and tfm.witness(r).profile in ("path", "tilt"))
+        assert (res.stage is Stage.NLP or (res.stage is Stage.CERTIFICATE and tfm.witness(r).profile in PATH_PROFILES)
                 or (res.stage is Stage.REFUTATION and res.message.startswith("box-limited hop"))), res.message
 
 
