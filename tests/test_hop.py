@@ -132,3 +132,17 @@ def test_off_or_default_robot_it_leaves_requests_alone(left_to_nlp):
     default = TFM(tfm_cfg=TFMConfig(**UNCAPPED))
     slow = [dataclasses.replace(r, duration=0.5) for r in left_to_nlp[:15]]
     assert all(default.hop.refute(r, default.robot.cfg.friction) is None for r in slow)
+
+
+def test_the_stage_bench_accounts_for_every_step():
+    """`python -m bench.stages` counts every env step once, under the stage that decided it, and its pool CPU is
+    the sum over the pool's rows."""
+    from bench.stages import main
+
+    out = main(["--steps", "48", "--envs", "4"])
+    rows = out["stages"]
+    assert out["steps"] >= 48 and abs(sum(r["share_of_steps"] for r in rows.values()) - 1.0) < 1e-9
+    pool = {k: r for k, r in rows.items() if not k.startswith("actor")}
+    assert abs(sum(r["share_of_steps"] for r in pool.values()) - out["pool_share"]) < 1e-9
+    assert 0.0 <= out["nlp_share"] <= out["pool_share"] and out["pool_cpu_ms_per_step"] >= 0.0
+    assert not pool or abs(sum(r["share_of_pool_cpu"] for r in pool.values()) - 1.0) < 1e-6
