@@ -294,8 +294,9 @@ class Certifier:
                     and np.all(g[other] >= lbg[other] - tol))
 
     def _path_lp(self, request, mu: float, mode: str) -> tuple[np.ndarray, np.ndarray] | None:
-        """The "path" profile: interior CoM and attitude nodes (each (N − 1, 3), relative to the start pose) chosen
-        by a small LP, or None where it finds no path with a non-negative friction margin.
+        """The path profiles (`mode`: "path", "tilt" or "torque"): interior CoM and attitude nodes (each (N − 1, 3),
+        relative to the start pose) chosen by a small LP, or None where it finds no path with a non-negative
+        friction margin.
 
         The LP keeps the net force's rows exact and linearises only the stance boxes in the attitude: its free
         variables are the nodes 2..N−1 (node 1 is the start, at rest) of the CoM r and attitude θ, and t. The net
@@ -305,7 +306,9 @@ class Certifier:
         differences to PATH_TURN · U_z,k dt² (the feet can only turn a supported body) and keeps the stance boxes,
         linearised about the previous iterate, PATH_BOX_MARGIN inside; PATH_ITERATIONS re-linearisations. The
         witness test then checks every row exactly (the feet's forces by the null-space LP), so the
-        linearisation can cost a witness, never a verdict."""
+        linearisation can cost a witness, never a verdict. "path" keeps the attitude on the sine profile (one LP);
+        "tilt" frees it; "torque" also has the feet's forces u_{k,i} as variables, each in its pyramid with margin
+        t, summing to U_k and producing the rotational rows' torque (`_torque_rows`), in place of PATH_TURN."""
         n, p, L = self.n, self._p, self.tfm.layout
         m = n - 2
         tilt, torque = mode != "path", mode == "torque"
@@ -401,7 +404,7 @@ class Certifier:
                     lo.append(-1.0 + PATH_BOX_MARGIN - const)
                     hi.append(1.0 - PATH_BOX_MARGIN - const)
             if torque:
-                self._torque_rows(request, nodes, sel, off0, force, dt, rows, lo, hi)
+                self._torque_rows(nodes, sel, off0, force, dt, rows, lo, hi)
             sol = self._path(np.vstack(rows), g=cost, lba=np.concatenate(lo), uba=np.concatenate(hi), lbx=lbx,
                              ubx=ubx)
             x = np.asarray(sol["x"]).ravel()
@@ -410,25 +413,27 @@ class Certifier:
             nodes = off0 + np.stack([sel[c] @ x for c in range(6)], axis=1)
         return nodes[1:n, 0:3], nodes[1:n, 3:6]
 
-    def _torque_rows(self, request, nodes, sel, off0, force, dt: float, rows, lo, hi) -> None:
-        """The "torque" profile's rotational rows, linearised about the iterate `nodes`: per interval k,
+    def _torque_rows(self, nodes, sel, off0, force, dt: float, rows, lo, hi) -> None:
+        """Append the "torque" profile's rotational rows, linearised about the iterate `nodes`: per interval k,
         Σ_i (p_i − r̄_k) × u_{k,i} = R(θ̄_k) (I α_k + ω̄_k × I ω̄_k) / (m g), with ω_k = E(θ̄_k) (θ_{k+1} − θ_k) / dt
         (ω_N = 0: the target is at rest) and α_k = (ω_{k+1} − ω_k) / dt linear in the attitude nodes."""
         n, p, L, cfg = self.n, self._p, self.tfm.layout, self.tfm.robot.cfg
-        x0 = p[L.p_x0]
-        feet = p[L.p_feet].reshape(3, 3)
-        inertia = np.asarray(cfg.inertia, float)
+        x0, feet = p[L.p_x0], p[L.p_feet].reshape(3, 3)
+        inertia, mg = np.asarray(cfg.inertia, float), cfg.mass * cfg.gravity
         th = x0[6:9] + nodes[:, 3:6]  # (N + 1, 3)
         rate = euler_rate_matrix(th[:n])  # (N, 3, 3)
         att = np.stack([sel[3:6, j, :] for j in range(n + 1)])  # (N + 1, 3, nx): θ_j − θ_0 = off0 + att @ x
-        w_lin = np.concatenate([np.einsum("kab,kbx->kax", rate, att[1:] - att[:-1]) / dt, np.zeros((1, *att.shape[1:]))])
-        w_off = np.concatenate([np.einsum("kab,kb->ka", rate, off0[1:, 3:6] - off0[:-1, 3:6]) / dt, np.zeros((1, 3))])
-        w_bar = np.concatenate([np.einsum("kab,kb->ka", rate, nodes[1:, 3:6] - nodes[:-1, 3:6]) / dt, np.zeros((1, 3))])
+
+        def omega(change):  # ω_0..ω_N (the last 0) for attitude increments (N, 3, ...) between the nodes
+            w = np.einsum("kab,kb...->ka...", rate, change) / dt
+            return np.concatenate([w, np.zeros((1, *w.shape[1:]))])
+
+        w_lin, w_off = omega(att[1:] - att[:-1]), omega(off0[1:, 3:6] - off0[:-1, 3:6])
+        w_bar = omega(nodes[1:, 3:6] - nodes[:-1, 3:6])
         rot = rotation(th[:n])  # (N, 3, 3)
-        mg = cfg.mass * cfg.gravity
         for k in range(n):
             lever = feet - (x0[0:3] + nodes[k, 0:3])
-            arm = sum(_skew(lever[i]) @ force[k, i] for i in range(3))  # (3, nx)
+            arm = sum(_skew(lever[i]) @ force[k, i] for i in range(3))  # (3, nx): Σ_i (p_i − r̄_k) × u_{k,i}
             acc_lin = inertia[:, None] * (w_lin[k + 1] - w_lin[k]) / dt
             acc_off = inertia * (w_off[k + 1] - w_off[k]) / dt + np.cross(w_bar[k], inertia * w_bar[k])
             rows.append(arm - rot[k] @ acc_lin / mg)
