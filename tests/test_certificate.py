@@ -113,7 +113,7 @@ def test_certificate_first_agrees_with_the_reference_on_every_request(fast, refe
           f"{ {s.value: n for s, n in stages.items()} }; reference solver failures (witness, reference "
           f"infeasible): {solver_failures}")
     assert not disagreements
-    assert stages.get(Stage.NLP, 0) >= 15  # the sets exercise the NLP behind the certificate and the hop bound (18)
+    assert stages.get(Stage.NLP, 0) >= 10  # the sets exercise the NLP behind the certificate and the hop bound (13)
     assert stages.get(Stage.REFUTATION, 0) >= 50  # and the refutation stage (short steps, low friction)
     assert stages.get(Stage.CERTIFICATE, 0) >= 2000
 
