@@ -59,7 +59,8 @@ request it refuted moved ≥ 0.67 of the bound (112 of 900 pool requests), and a
 
 REFUTE_MIN = 1e-9
 """The proven lower bound on t* that refutes (in the rows' units: m, m/s, m g); far above numpy's round-off on
-this LP, far below the bounds that refute (1e-4 to 1e-2 on 112 refuted requests; the others prove ≤ 0)."""
+this LP, far below the bounds that refute (1e-4 to 0.24, median 2e-3, on 112 refuted requests; the others prove
+≤ 0)."""
 
 
 def excursion(duration: float, mu: float, n: int, gravity: float, tol: float) -> float:
