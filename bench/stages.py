@@ -24,7 +24,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-POLICY_SET = ["policy.init_selector_loc=-1.2", "policy.init_log_std=-1.6"]
+from feasibility_workers.hop import PREFIX as HOP_PREFIX  # noqa: E402
 
 
 def stage_of(tfm, request, result) -> str:
@@ -32,7 +32,7 @@ def stage_of(tfm, request, result) -> str:
     stage = result.stage.value
     if stage == "certificate":
         return tfm.witness(request).profile
-    if stage == "refutation" and result.message.startswith("box-limited hop"):
+    if stage == "refutation" and result.message.startswith(HOP_PREFIX):
         return "hop"
     if stage == "nlp":
         return "nlp_feasible" if result.feasible else "nlp_infeasible"
@@ -44,6 +44,7 @@ def main(argv=None) -> dict:
     from tensordict import TensorDict
 
     from actors.mdp import PileMDP
+    from bench.pipeline import POLICY_SET
     from common.config import EnvConfig, PolicyConfig, parse_overrides, regime_robot
     from common.policy import OBS_KEYS, make_actor
     from feasibility_workers.tfm import TFM

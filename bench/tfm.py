@@ -43,6 +43,7 @@ from actors.mdp import PileMDP  # noqa: E402
 from common.config import REGIMES, EnvConfig, RobotConfig, regime_robot  # noqa: E402
 from common.config import TFMConfig  # noqa: E402
 from common.transition import FeasibilityResult, Reason, Stage  # noqa: E402
+from feasibility_workers.hop import PREFIX as HOP_PREFIX  # noqa: E402
 from feasibility_workers.tfm import TFM  # noqa: E402
 
 KINDS = ("E1", "E2", "E3")
@@ -101,7 +102,7 @@ def measure(req, fast: TFM, nlp_only: TFM, reference: TFM, mu=None) -> dict:
     res, ms = timed(fast.check, req, mu=mu)
     row = {"ms": ms, "reason": res.reason, "stage": res.stage, "feasible": res.feasible,
            "iterations": res.iterations, "ref_feasible": reference.check(req, mu=mu).feasible,
-           "duration": req.duration, "hop": res.stage is Stage.REFUTATION and res.message.startswith("box-limited")}
+           "duration": req.duration, "hop": res.stage is Stage.REFUTATION and res.message.startswith(HOP_PREFIX)}
     if res.stage in (Stage.REFUTATION, Stage.CERTIFICATE, Stage.NLP):
         row["cert_ms"] = timed(fast.witness, req, mu)[1]
         nlp, row["nlp_ms"] = timed(nlp_only.check, req, mu=mu)

@@ -57,6 +57,10 @@ moves 0.55 of the bound with no vertical motion). Where to run, not a verdict: i
 request it refuted moved ≥ 0.67 of the bound (112 of 900 pool requests), and at the default robot (bound
 ~0.55 m) it never runs."""
 
+PREFIX = "box-limited hop"
+"""How the stage's messages start: its rejections share Stage.REFUTATION with the friction bound's
+(`bench.tfm` and `bench.stages` count them apart by it)."""
+
 REFUTE_MIN = 1e-9
 """The proven lower bound on t* that refutes (in the rows' units: m, m/s, m g); far above numpy's round-off on
 this LP, far below the bounds that refute (1e-4 to 0.24, median 2e-3, on 112 refuted requests; the others prove
@@ -188,7 +192,7 @@ class HopBound:
         bound = self._lp(request, mu, centre, half, ceiling)
         if not bound > REFUTE_MIN:
             return None
-        return (f"box-limited hop: no CoM path under the stance boxes' ceiling "
+        return (f"{PREFIX}: no CoM path under the stance boxes' ceiling "
                 f"({(ceiling - max(r0[2], r1[2])) * 1e3:.1f} mm above the higher end) meets the friction cones "
                 f"(proven excess ≥ {bound:.1e} m g)")
 
