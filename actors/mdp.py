@@ -119,21 +119,27 @@ class PileMDP:
         c = self.cfg
         self.scale = np.array([c.max_dcom_xy, c.max_dcom_xy, c.max_dcom_z, c.max_datt, c.max_datt])
         self.reach = ReachSearch(self.robot, self.scale, self._repair_reach())
-        # the reset's test of the first step ignores the cap, so both checkers draw the same episodes
-        capped = np.any(self.reach.scale != self.scale)
-        self.start_reach = ReachSearch(self.robot, self.scale) if capped else self.reach
+        # the reset's test of the first step: within the robot's friction reach whatever the checker, so both
+        # checkers draw the same episodes and no start needs a first move the dynamics rule out
+        self.start_reach = ReachSearch(self.robot, self.scale, self._friction_reach())
+
+    def _friction_reach(self) -> float:
+        """The friction bound of one step along x and y (m; feasibility_workers.refutation.friction_reach): no
+        move beyond it passes the TFM. ~0.5 m at the default robot (beyond the action scale), 10.5 mm in the
+        dynamic regime."""
+        from feasibility_workers.refutation import friction_reach
+
+        r, t = self.cfg.robot, self.cfg.tfm
+        return friction_reach(r.step_duration, r.friction, t.n_intervals, r.gravity, t.check_tol)
 
     def _repair_reach(self) -> float:
         """How far along x and y a move the MDP substitutes may go (EnvConfig.reach_within_friction): a fraction
-        REPAIR_MARGIN of the friction bound of one step (feasibility_workers.refutation.friction_reach) when the
-        TFM decides the steps, else unbounded."""
+        REPAIR_MARGIN of the friction bound of one step (`_friction_reach`) when the TFM decides the steps, else
+        unbounded."""
         c = self.cfg
         if not (c.reach_within_friction and c.feasibility == "tfm"):
             return np.inf
-        from feasibility_workers.refutation import friction_reach
-
-        r, t = c.robot, c.tfm
-        return REPAIR_MARGIN * friction_reach(r.step_duration, r.friction, t.n_intervals, r.gravity, t.check_tol)
+        return REPAIR_MARGIN * self._friction_reach()
 
     # ----- reset (§4.2) ----------------------------------------------------------------------------------------
     def reset(self, seed: int) -> State:

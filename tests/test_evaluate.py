@@ -331,6 +331,32 @@ def test_warmstart_scales_the_body_moves_only(tmp_path):
         warmstart.main(["--from", src, "--to", str(tmp_path / "other"), "--move-scale", "0"])
 
 
+def test_warmstart_switches_the_mdp_a_run_resumes_under(tmp_path):
+    """deploy.warmstart --set env.…: the new run is recorded as trained under the source's switches updated by
+    the new ones (evaluation uses them), its weights are the source's, and a resume accepts only those switches;
+    a bad switch is refused and writes nothing."""
+    import torch
+
+    from common import checkpoint as ckpt
+    from common.config import RunConfig, TrainConfig, checkpoint_env
+    from deploy import warmstart
+    from learner.ppo import resume_conflict
+
+    src = os.path.join(SHIPPED, "dynamic", "E2_tfm", "checkpoint.pt")
+    run = tmp_path / "run"
+    assert warmstart.main(["--from", src, "--to", str(run), "--set", "env.robot.box_count=5"]) == 0
+    before, after = ckpt.load(src), ckpt.load(str(run / "checkpoint.pt"))
+    assert checkpoint_env(before) == {"robot.box_count": 3} and checkpoint_env(after) == {"robot.box_count": 5}
+    assert all(torch.equal(before["actor"][k], v) for k, v in after["actor"].items())
+    assert ev.mdp_switches(str(run / "checkpoint.pt")) == {"robot.box_count": 5}
+    for boxes, ok in ((5, True), (3, False)):
+        rc = RunConfig(train=TrainConfig(), overrides=(f"env.robot.box_count={boxes}",))
+        assert (resume_conflict(rc, str(run / "checkpoint.pt")) is None) == ok
+    with pytest.raises(SystemExit):
+        warmstart.main(["--from", src, "--to", str(tmp_path / "bad"), "--set", "env.robot.no_such=1"])
+    assert not (tmp_path / "bad").exists()
+
+
 def test_policy_alone_runs_the_same_episodes_with_the_repairs_off(checkpoint):
     """--policy-alone: aggregate.policy_alone is the same episodes under REPAIRS_OFF (nothing repaired there)."""
     kw = dict(episodes=4, seed=7, feasibility="kinematic", workers=1, max_steps=40, progress=False)

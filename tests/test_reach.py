@@ -318,3 +318,38 @@ def test_repairs_stay_within_the_friction_bound_where_the_tfm_decides():
         a = np.concatenate([rng.uniform(-1, 1, 5), rng.uniform(-1, 1, 3)])
         p, q = (m.propose(s, a) for m in default)
         assert np.array_equal(p.com, q.com) and np.array_equal(p.swing_piles, q.swing_piles)
+
+
+def test_dynamic_regime_starts_allow_a_first_step_within_the_friction_reach():
+    """The reset resamples a start from which no move within the friction bound of one step gives every swing leg
+    a pile (no first step can pass the TFM: stuck from step 0 whatever the policy). Evaluation episode 12 of seed
+    3 at E2/400 (the shipped dynamic policies' three boxes per leg) was such a start under the old rule (the search
+    at the action scale); both checkers now draw a steppable start there, the same one, and the default regime's
+    episodes are unchanged."""
+    import dataclasses
+
+    from actors.reach import ReachSearch
+    from common.config import regime_robot
+
+    zero = np.zeros(5)
+    robot = dataclasses.replace(regime_robot("dynamic"), box_count=3)
+    mdps = [PileMDP(EnvConfig(kind="E2", n_piles=400, robot=robot, feasibility=f))
+            for f in ("tfm", "kinematic")]
+    m = mdps[0]
+    within = ReachSearch(m.robot, m.scale, m._friction_reach())
+    trap_seed = ev.episode_seed(3, 12)
+    for seed in (trap_seed, *range(15)):
+        a, b = (x.reset(seed) for x in mdps)
+        assert np.array_equal(a.com, b.com) and np.array_equal(a.feet, b.feet)
+        assert within.repair(a.episode.terrain, a, zero) is not None, seed
+    old = PileMDP(m.cfg)
+    old.start_reach = ReachSearch(old.robot, old.scale)  # the old rule: the first step at the action scale
+    trapped = old.reset(trap_seed)
+    assert within.repair(trapped.episode.terrain, trapped, zero) is None
+    assert not np.array_equal(trapped.com, m.reset(trap_seed).com)
+    default = PileMDP(EnvConfig(kind="E2", n_piles=400))
+    assert default._friction_reach() > default.scale[0]
+    old = PileMDP(default.cfg)
+    old.start_reach = ReachSearch(old.robot, old.scale)
+    for seed in range(10):
+        assert np.array_equal(default.reset(seed).com, old.reset(seed).com)
