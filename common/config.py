@@ -70,7 +70,10 @@ class RobotConfig:
     one box holds ~20 % of the piles a leg reaches by IK. Piles inside a swing leg's box(es) at 150 reset poses,
     with 1, 2, 3 boxes: E2/400 1.41, 1.99, 2.48 (every swing leg has one at 53, 71, 87 % of the poses), E1/400
     2.43, 2.43, 3.08; by exact IK 7.3 and 7.8 (100 poses). Set per run with `--set env.robot.box_count=3`
-    (kept in the checkpoint, like the MDP switches)."""
+    (kept in the checkpoint, like the MDP switches). In the dynamic regime, where a step moves the body at most
+    ~9.6 mm, more boxes let a stance foot stay held: the three-box E2 TFM policy evaluated with 3 / 4 / 5 / 6
+    boxes and no retraining (E2/400, validation seeds 3 and 2, 150 and 100 episodes) reached 92 / 97 / 97 / 96 %
+    and 95 / 100 / 99 / 100 %; checkpoints/dynamic/E2_tfm was then trained on with five (docs/dynamic.md)."""
 
 
 REGIMES: dict[str, dict] = {

@@ -342,7 +342,7 @@ def test_warmstart_switches_the_mdp_a_run_resumes_under(tmp_path):
     from deploy import warmstart
     from learner.ppo import resume_conflict
 
-    src = os.path.join(SHIPPED, "dynamic", "E2_tfm", "checkpoint.pt")
+    src = os.path.join(SHIPPED, "dynamic", "E1_tfm", "checkpoint.pt")
     run = tmp_path / "run"
     assert warmstart.main(["--from", src, "--to", str(run), "--set", "env.robot.box_count=5"]) == 0
     before, after = ckpt.load(src), ckpt.load(str(run / "checkpoint.pt"))
