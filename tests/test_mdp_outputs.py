@@ -1,15 +1,21 @@
 """The MDP core's outputs on recorded, seeded episodes: a regression lock for optimisations of its step.
 
-tests/data/mdp_outputs.npz was recorded by `record()` below with the implementation before the vectorised
-rewrite of actors/mdp.py, actors/reach.py and the box helpers of common/robot.py. Every scenario replays its
-episodes from their seeds (`PileMDP.reset`) with the same actions and a deterministic checker, and each step's
-outputs must match bit for bit:
+tests/data/mdp_outputs.npz holds seeded episodes, every step's input state and outputs (`rollout()` below;
+re-recorded in issue 29 by today's implementation, which had replayed the earlier fixture, recorded before the
+vectorised rewrite of actors/mdp.py, actors/reach.py and common/robot.py's box helpers, bit for bit on the
+machine that recorded that one). The test replays each step
+from its recorded input state (episode from its seed, the same action, a deterministic checker), so the
+comparison does not depend on how earlier steps rounded, and checks:
 
-- stored in full: the swing piles picked, Proposal.repaired / relanded, whether there is a request and the
-  checker's verdict, the proposed CoM and attitude (float64), the observation's local_idx;
-- stored as a per-step digest (BLAKE2b of the raw bytes, which would make the fixture too large in full): the
-  action, the request arrays (TransitionRequest.as_dict), the observation's local_rel and proprio, the reward, and for every
-  `FULL_EVERY`-th step local_rel and proprio in full too, so a failure shows where the floats went.
+- identical: the swing piles picked, Proposal.repaired / relanded, whether there is a request, the checker's
+  verdict, whether the step was accepted, the observation's local_idx;
+- within FLOAT_TOL: the proposed CoM and attitude, the reward; within OBS_TOL: the observation's local_rel and
+  proprio at every FULL_EVERY-th step;
+- that the recorded states chain (each the state the step before committed, the first the reset's).
+
+Steps whose outputs change when their input moves by a few units in the last place (`fragile_rows`, ~3 %:
+inputs on a decision boundary) are recorded as such and not compared: bit-for-bit replays of whole episodes
+diverged between machines (1e-17 differences in the CoM, then another pick hundreds of steps later).
 
 The scenarios cover E1–E3 at Np 400 and 600 with the benchmark's biased actions (bench.env._actions) and with
 uniform actions in (−1, 1), which make the reach repair, the stall escape and best_landing fire; and the
@@ -33,7 +39,11 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURE = os.path.join(ROOT, "tests", "data", "mdp_outputs.npz")
 FULL_EVERY = 16
-"""Steps whose local_rel and proprio are stored in full (besides the digest of every step)."""
+"""Steps whose observation local_rel and proprio are stored (their local_idx is stored for every step)."""
+FLOAT_TOL = 1e-12
+"""Largest difference allowed in a float64 output (m, rad, reward): far below any effect, far above round-off."""
+OBS_TOL = 1e-6
+"""The same for the float32 observation arrays."""
 
 SCENARIOS = (
     # (kind, Np, regime, actions, first seed, episodes, steps per episode[, EnvConfig overrides])
@@ -91,55 +101,116 @@ def _actions(kind: str, n: int, seed: int) -> np.ndarray:
     return a
 
 
-def _digest(*arrays) -> np.ndarray:
-    h = hashlib.blake2b(digest_size=16)
-    for a in arrays:
-        a = np.ascontiguousarray(a)
-        h.update(str((a.dtype, a.shape)).encode())
-        h.update(a.tobytes())
-    return np.frombuffer(h.digest(), dtype=np.uint8)
+def _outputs(mdp, checker, state, action) -> tuple[dict, object]:
+    """One step's outputs (the fixture's per-step arrays) and the StepResult."""
+    prop = mdp.propose(state, action)
+    res = None if prop.request is None else checker(prop.request)
+    step = mdp.commit(state, prop, res)
+    obs = mdp.observe(step.state)
+    return {"picks": prop.swing_piles, "repaired": prop.repaired, "relanded": prop.relanded,
+            "request": prop.request is not None, "feasible": res is not None and res.feasible,
+            "com": prop.com, "euler": prop.euler, "local_idx": obs["local_idx"], "reward": step.reward,
+            "accepted": step.accepted, "local_rel": obs["local_rel"], "proprio": obs["proprio"]}, step
 
 
-def replay(scenarios=SCENARIOS) -> dict[str, np.ndarray]:
-    """Run every scenario's episodes and collect the per-step outputs (the fixture's arrays)."""
-    out: dict[str, list] = {k: [] for k in ("scenario", "seed", "step", "picks", "repaired", "relanded",
-                                            "request", "feasible", "com", "euler", "local_idx", "digest")}
-    full: dict[str, list] = {"full_local_rel": [], "full_proprio": []}
+def _state_arrays(state) -> dict:
+    return {"state_com": state.com, "state_euler": state.euler, "state_feet": state.feet,
+            "state_counts": np.array([state.tripod, state.step, state.rejections, state.refused])}
+
+
+def _pack(rows: list[dict]) -> dict[str, np.ndarray]:
+    """Per-step dicts → the fixture's arrays; local_rel and proprio only every FULL_EVERY-th step."""
+    arrays = {k: np.asarray([r[k] for r in rows]) for k in rows[0] if k not in ("local_rel", "proprio")}
+    full = [r for n, r in enumerate(rows) if n % FULL_EVERY == 0]
+    arrays["full_local_rel"] = np.asarray([r["local_rel"] for r in full], dtype=np.float32)
+    arrays["full_proprio"] = np.asarray([r["proprio"] for r in full], dtype=np.float32)
+    for k in ("scenario", "step", "picks", "local_idx"):
+        arrays[k] = arrays[k].astype(np.int16)
+    arrays["seed"] = arrays["seed"].astype(np.int32)
+    for k in arrays:
+        if k.endswith("counts"):
+            arrays[k] = arrays[k].astype(np.int32)
+        elif k.split("_", 1)[-1] in ("com", "euler", "feet", "reward"):
+            arrays[k] = arrays[k].astype(np.float64)
+    return arrays
+
+
+def rollout(scenarios=SCENARIOS) -> dict[str, np.ndarray]:
+    """Run every scenario's episodes from their seeds and collect each step's input state and outputs."""
+    rows = []
     for s, (kind, n_piles, regime, acts, seed0, episodes, steps, *overrides) in enumerate(scenarios):
         mdp, checker = _setup(kind, n_piles, regime, *(overrides or [{}]))
         for e in range(episodes):
             seed = seed0 + e
             state = mdp.reset(seed)
             for i, a in enumerate(_actions(acts, steps, seed + 7919)):
-                prop = mdp.propose(state, a)
-                res = None if prop.request is None else checker(prop.request)
-                step = mdp.commit(state, prop, res)
-                obs = mdp.observe(step.state)
-                req = [] if prop.request is None else [v for v in prop.request.as_dict().values()]
-                n = len(out["seed"])
-                for k, v in (("scenario", s), ("seed", seed), ("step", i), ("picks", prop.swing_piles),
-                             ("repaired", prop.repaired), ("relanded", prop.relanded),
-                             ("request", prop.request is not None), ("feasible", res is not None and res.feasible),
-                             ("com", prop.com), ("euler", prop.euler), ("local_idx", obs["local_idx"])):
-                    out[k].append(v)
-                out["digest"].append(_digest(a, *[np.asarray(v) for v in req], obs["local_rel"], obs["proprio"],
-                                             np.float64(step.reward), np.bool_(step.accepted)))
-                if n % FULL_EVERY == 0:
-                    full["full_local_rel"].append(obs["local_rel"])
-                    full["full_proprio"].append(obs["proprio"])
+                out, step = _outputs(mdp, checker, state, a)
+                rows.append({"scenario": s, "seed": seed, "step": i, **_state_arrays(state), **out})
                 if step.terminated or step.truncated:
                     break
                 state = step.state
-    arrays = {k: np.asarray(v) for k, v in {**out, **full}.items()}
-    for k in ("scenario", "step", "picks", "local_idx"):
-        arrays[k] = arrays[k].astype(np.int16)
-    arrays["seed"] = arrays["seed"].astype(np.int32)
-    arrays["com"], arrays["euler"] = arrays["com"].astype(np.float64), arrays["euler"].astype(np.float64)
-    return arrays
+    return _pack(rows)
+
+
+def replay(recorded: dict[str, np.ndarray], scenarios=SCENARIOS) -> dict[str, np.ndarray]:
+    """Every recorded step again, from its recorded input state (episode from its seed, the same action), so a
+    difference stays in the step that makes it instead of changing the rest of the episode."""
+    from actors.mdp import State
+
+    rows, setups, episodes = [], {}, {}
+    for n in range(len(recorded["seed"])):
+        s, seed, i = int(recorded["scenario"][n]), int(recorded["seed"][n]), int(recorded["step"][n])
+        kind, n_piles, regime, acts, _, _, steps, *overrides = scenarios[s]
+        if s not in setups:
+            setups[s] = _setup(kind, n_piles, regime, *(overrides or [{}]))
+        mdp, checker = setups[s]
+        if (s, seed) not in episodes:
+            start = mdp.reset(seed)
+            episodes[s, seed] = (start.episode, _actions(acts, steps, seed + 7919), start)
+        episode, actions, _ = episodes[s, seed]
+        tripod, step, rejections, refused = (int(x) for x in recorded["state_counts"][n])
+        state = State(episode, recorded["state_com"][n].copy(), recorded["state_euler"][n].copy(),
+                      recorded["state_feet"][n].copy(), tripod, step, rejections, refused)
+        out, committed = _outputs(mdp, checker, state, actions[i])
+        chain = {f"next_{k[6:]}": v for k, v in _state_arrays(committed.state).items()}
+        chain.update({f"reset_{k[6:]}": v for k, v in _state_arrays(episodes[s, seed][2]).items()})
+        rows.append({"scenario": s, "seed": seed, "step": i, **_state_arrays(state), **out, **chain})
+    return _pack(rows)
+
+
+KEYS = ("picks", "repaired", "relanded", "request", "feasible", "accepted", "local_idx", "com", "euler", "reward")
+"""The per-step outputs compared at every step (the float32 observation arrays only at every FULL_EVERY-th)."""
+
+
+def differing(want: np.ndarray, got: np.ndarray) -> np.ndarray:
+    """(rows,) bool: the rows of one output array that differ (floats beyond FLOAT_TOL / OBS_TOL)."""
+    if want.dtype.kind == "f":
+        tol = OBS_TOL if want.dtype == np.float32 else FLOAT_TOL
+        same = np.isclose(got, want, rtol=0, atol=tol) | (np.isnan(got) & np.isnan(want))
+    else:
+        same = got == want
+    return ~np.all(same.reshape(len(want), -1), axis=1)
+
+
+def fragile_rows(arrays: dict[str, np.ndarray], tries: int = 12, ulps: int = 16) -> np.ndarray:
+    """(rows,) bool: the steps whose outputs change when their input state moves by a few units in the last
+    place (`tries` random relative perturbations of its floats, each up to ±`ulps` eps). A step whose input sits on a decision boundary (the
+    stance slide leaves a foot on its box's edge) decides by the last bit, which another machine or numpy build
+    may compute differently; the lock compares every other step."""
+    rng, fragile = np.random.default_rng(0), np.zeros(len(arrays["seed"]), bool)
+    for _ in range(tries):
+        moved = dict(arrays)
+        for k in ("state_com", "state_euler", "state_feet"):
+            moved[k] = arrays[k] * (1 + rng.integers(-ulps, ulps + 1, arrays[k].shape) * np.finfo(float).eps)
+        got = replay(moved)
+        for k in KEYS:
+            fragile |= differing(arrays[k], got[k])
+    return fragile
 
 
 def record(path: str = FIXTURE) -> dict[str, np.ndarray]:
-    arrays = replay()
+    arrays = rollout()
+    arrays["fragile"] = fragile_rows(arrays)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     np.savez_compressed(path, **arrays)
     return arrays
@@ -152,8 +223,8 @@ def recorded():
 
 
 @pytest.fixture(scope="module")
-def replayed():
-    return replay()
+def replayed(recorded):
+    return replay(recorded)
 
 
 def test_fixture_exercises_the_repairs(recorded):
@@ -162,20 +233,42 @@ def test_fixture_exercises_the_repairs(recorded):
     assert (~recorded["feasible"] & recorded["request"]).sum() >= 30  # rejections keep the state (and back off)
 
 
-@pytest.mark.parametrize("key", ["scenario", "seed", "step", "picks", "repaired", "relanded", "request",
-                                 "feasible", "local_idx", "com", "euler", "full_local_rel", "full_proprio",
-                                 "digest"])
+def test_each_recorded_state_is_the_one_before_it_committed(recorded, replayed):
+    """The fixture's input states chain: an episode's first is the reset's, every later one is the state the
+    step before it committed (so replaying from them is replaying the episodes)."""
+    rows = len(recorded["seed"])
+    same = (recorded["scenario"][1:] == recorded["scenario"][:-1]) & (recorded["seed"][1:] == recorded["seed"][:-1])
+    assert np.all(recorded["step"][1:][same] == recorded["step"][:-1][same] + 1)
+    first = np.flatnonzero(recorded["step"] == 0)
+    assert len(first) == rows - same.sum()
+    for key in ("com", "euler", "feet", "counts"):
+        want = recorded[f"state_{key}"]
+        assert np.allclose(replayed[f"next_{key}"][:-1][same], want[1:][same], rtol=0, atol=FLOAT_TOL), key
+        assert np.allclose(replayed[f"reset_{key}"][first], want[first], rtol=0, atol=FLOAT_TOL), key
+
+
+def test_few_steps_are_fragile(recorded):
+    """The steps the lock skips (`fragile_rows`) are a small share, so it still covers the repairs' decisions."""
+    fragile = recorded["fragile"]
+    assert fragile.sum() <= 0.05 * len(fragile)
+    assert (recorded["repaired"] & ~fragile).sum() >= 30 and (recorded["relanded"] & ~fragile).sum() >= 30
+
+
+@pytest.mark.parametrize("key", [*KEYS, "full_local_rel", "full_proprio"])
 def test_outputs_unchanged(recorded, replayed, key):
-    """Bit-identical: indices and verdicts, and the floats too (no tolerance)."""
+    """Indices and verdicts identical, floats within FLOAT_TOL (float64; OBS_TOL for the float32 observation),
+    at every step but the fragile ones: the same arithmetic may differ in its last bits between machines and
+    numpy builds."""
     want, got = recorded[key], replayed[key]
-    assert got.shape == want.shape, f"{key}: {got.shape} != {want.shape} (the episodes diverged)"
-    bad = np.flatnonzero(~np.all((got == want).reshape(len(want), -1), axis=1))
+    assert got.shape == want.shape, f"{key}: {got.shape} != {want.shape}"
+    skip = recorded["fragile"] if len(want) == len(recorded["fragile"]) else recorded["fragile"][::FULL_EVERY]
+    bad = np.flatnonzero(differing(want, got) & ~skip)
     assert not len(bad), f"{key}: {len(bad)} of {len(want)} steps differ, first at row {bad[0]}"
 
 
 if __name__ == "__main__":
     sys.path.insert(0, ROOT)
     a = record()
-    print(f"{len(a['seed'])} steps; repaired {a['repaired'].sum()}, relanded {a['relanded'].sum()}, "
+    print(f"{len(a['seed'])} steps ({a['fragile'].sum()} fragile); repaired {a['repaired'].sum()}, relanded {a['relanded'].sum()}, "
           f"no request {(~a['request']).sum()}, rejected {(a['request'] & ~a['feasible']).sum()}; "
           f"{os.path.getsize(FIXTURE) / 1e3:.0f} kB")
