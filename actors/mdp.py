@@ -125,7 +125,7 @@ class PileMDP:
 
     def _friction_reach(self) -> float:
         """The friction bound of one step along x and y (m; feasibility_workers.refutation.friction_reach): no
-        move beyond it passes the TFM. ~0.5 m at the default robot (beyond the action scale), 10.5 mm in the
+        move beyond it passes the TFM. ~0.55 m at the default robot (beyond the action scale), 9.6 mm in the
         dynamic regime."""
         from feasibility_workers.refutation import friction_reach
 
@@ -144,7 +144,8 @@ class PileMDP:
     # ----- reset (§4.2) ----------------------------------------------------------------------------------------
     def reset(self, seed: int) -> State:
         """A new field, start and target drawn from `seed`; resampled until the initial stance is kinematic (and,
-        with reach_projection, until the first step is possible: some move gives every swing leg a pile)."""
+        with reach_projection, until the first step is possible: some move within the friction reach gives every
+        swing leg a pile)."""
         rng = np.random.default_rng(seed)
         c = self.cfg
         n_piles = int(rng.choice(c.piles_draw)) if c.piles_draw else c.n_piles
