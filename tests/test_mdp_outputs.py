@@ -3,9 +3,9 @@
 tests/data/mdp_outputs.npz holds seeded episodes, every step's input state and outputs (`rollout()` below;
 re-recorded in issue 29 by today's implementation, which had replayed the earlier fixture, recorded before the
 vectorised rewrite of actors/mdp.py, actors/reach.py and common/robot.py's box helpers, bit for bit on the
-machine that recorded that one). The test replays each step
-from its recorded input state (episode from its seed, the same action, a deterministic checker), so the
-comparison does not depend on how earlier steps rounded, and checks:
+machine that recorded that one). The test replays each step from its recorded input state (episode from its
+seed, the same action, a deterministic checker), so the comparison does not depend on how earlier steps
+rounded, and checks:
 
 - identical: the swing piles picked, Proposal.repaired / relanded, whether there is a request, the checker's
   verdict, whether the step was accepted, the observation's local_idx;
@@ -29,7 +29,6 @@ Regenerate (only when the MDP's behaviour changes on purpose): python tests/test
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 import sys
 
@@ -167,13 +166,13 @@ def replay(recorded: dict[str, np.ndarray], scenarios=SCENARIOS) -> dict[str, np
         if (s, seed) not in episodes:
             start = mdp.reset(seed)
             episodes[s, seed] = (start.episode, _actions(acts, steps, seed + 7919), start)
-        episode, actions, _ = episodes[s, seed]
+        episode, actions, start = episodes[s, seed]
         tripod, step, rejections, refused = (int(x) for x in recorded["state_counts"][n])
         state = State(episode, recorded["state_com"][n].copy(), recorded["state_euler"][n].copy(),
                       recorded["state_feet"][n].copy(), tripod, step, rejections, refused)
         out, committed = _outputs(mdp, checker, state, actions[i])
         chain = {f"next_{k[6:]}": v for k, v in _state_arrays(committed.state).items()}
-        chain.update({f"reset_{k[6:]}": v for k, v in _state_arrays(episodes[s, seed][2]).items()})
+        chain.update({f"reset_{k[6:]}": v for k, v in _state_arrays(start).items()})
         rows.append({"scenario": s, "seed": seed, "step": i, **_state_arrays(state), **out, **chain})
     return _pack(rows)
 
@@ -194,9 +193,9 @@ def differing(want: np.ndarray, got: np.ndarray) -> np.ndarray:
 
 def fragile_rows(arrays: dict[str, np.ndarray], tries: int = 12, ulps: int = 16) -> np.ndarray:
     """(rows,) bool: the steps whose outputs change when their input state moves by a few units in the last
-    place (`tries` random relative perturbations of its floats, each up to ±`ulps` eps). A step whose input sits on a decision boundary (the
-    stance slide leaves a foot on its box's edge) decides by the last bit, which another machine or numpy build
-    may compute differently; the lock compares every other step."""
+    place (`tries` random relative perturbations of its floats, each up to ±`ulps` eps). A step whose input
+    sits on a decision boundary (the stance slide leaves a foot on its box's edge) decides by the last bit,
+    which another machine or numpy build may compute differently; the lock compares every other step."""
     rng, fragile = np.random.default_rng(0), np.zeros(len(arrays["seed"]), bool)
     for _ in range(tries):
         moved = dict(arrays)
@@ -269,6 +268,7 @@ def test_outputs_unchanged(recorded, replayed, key):
 if __name__ == "__main__":
     sys.path.insert(0, ROOT)
     a = record()
-    print(f"{len(a['seed'])} steps ({a['fragile'].sum()} fragile); repaired {a['repaired'].sum()}, relanded {a['relanded'].sum()}, "
-          f"no request {(~a['request']).sum()}, rejected {(a['request'] & ~a['feasible']).sum()}; "
+    print(f"{len(a['seed'])} steps ({a['fragile'].sum()} fragile); repaired {a['repaired'].sum()}, "
+          f"relanded {a['relanded'].sum()}, no request {(~a['request']).sum()}, "
+          f"rejected {(a['request'] & ~a['feasible']).sum()}; "
           f"{os.path.getsize(FIXTURE) / 1e3:.0f} kB")
