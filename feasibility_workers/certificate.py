@@ -14,9 +14,11 @@ objective plays no part in the verdict. This module builds one candidate point p
   angular-velocity rows the body torque I (ω_{k+1} − ω_k)/dt + ω_k × I ω_k; rotated to the world frame, that is
   the torque Σ (p_i − r_k) × f_i the three stance feet must produce.
 - **Forces.** 6 equations in 9 unknowns per interval: the least-norm solution (the minimiser of the NLP's own
-  Σ |f|² for this path), and where it leaves a friction pyramid, a small LP over the 3-dimensional null space
-  that maximises the worst pyramid margin (HiGHS through CasADi's `conic`, `feasibility_workers.lp`). Either
-  way the equality rows hold to round-off.
+  Σ |f|² for this path); where it leaves a friction pyramid, the least-norm forces plus the internal forces
+  between the feet (the 3-dimensional null space) that align each foot's force with the net force in the
+  least-squares sense (`_friction_forces`, in closed form), if that has the larger worst pyramid margin; and
+  where the pyramids still fail, a small LP over the null space that maximises the worst pyramid margin (HiGHS
+  through CasADi's `conic`, `feasibility_workers.lp`). Every way the equality rows hold to round-off.
 
 The candidate is then tested against the NLP's own rows (`TFM.g`, the same CasADi function, the same
 lbg/ubg/lbz/ubz and `check_tol`). A point that passes is a witness and the transition is feasible; one that fails
@@ -36,16 +38,17 @@ weight the coast leaves unsupported) is the least the move needs (`hop_depth`).
 Where friction binds, the hop's rise is what the stance boxes stop (their vertical half-size is ~19 mm): in the
 dynamic regime the NLP decided 15–27 % of the training steps, ~85 % of them feasible, with moves at 0.45–0.98 of
 the friction bound. The last three profiles (`PATH_PROFILES`) find such paths with a small LP
-(`Certifier._path_lp`, HiGHS): "path" chooses the CoM nodes (each axis its own timing, any lift) that maximise the
-net force's friction margin under the stance boxes, with the attitude on the sine profile (so the boxes are
-linear in the nodes); "tilt" chooses the attitude nodes as well, with the boxes linearised in the attitude about
-the previous iterate (two iterations) and the attitude's acceleration limited by the support, as the NLP's
-solutions tilt the body to keep the feet in their boxes during the rise; "torque" (issue 29, second stop) adds
-the three feet's forces as variables, each in its own pyramid, summing to the net force and producing the torque
-the rotational rows demand of the attitude path (linearised about the iterate, two iterations): what "tilt"'s
-candidates failed on (their forces could not be spread over the feet within the pyramids). Either way the forces
-are then distributed over the feet as above and every row is tested exactly, so a linearisation error can cost a
-witness, never a verdict. On the regime's requests that "path" and "tilt" leave, "torque" certifies 105 of the
+(`Certifier._path_iterates`, HiGHS): "path" chooses the CoM nodes (each axis its own timing, any lift) that
+maximise the net force's friction margin under the stance boxes, with the attitude on the sine profile (so the
+boxes are linear in the nodes); "tilt" chooses the attitude nodes as well, with the boxes linearised in the
+attitude about the previous iterate (up to two iterations, each iterate tested) and the attitude's acceleration
+limited by the support, as the NLP's solutions tilt the body to keep the feet in their boxes during the rise;
+"torque" (issue 29, second stop) adds the three feet's forces as variables, each in its own pyramid, summing to
+the net force and producing the torque the rotational rows demand of the attitude path (linearised about the
+iterate, up to two iterations): what "tilt"'s candidates failed on (their forces could not be spread over the
+feet within the pyramids). Either way the forces are then distributed over the feet as above and every row is
+tested exactly, so a linearisation error can cost a witness, never a verdict. On the regime's requests that
+"path" and "tilt" leave, "torque" certifies 105 of the
 110 the reference finds feasible (tests/test_certificate.py: the regime's recorded proposals).
 """
 
@@ -75,7 +78,7 @@ def profiles(n: int) -> dict[str, np.ndarray]:
 
 
 PATH_PROFILES = ("path", "tilt", "torque")
-"""The profiles whose path comes from an LP (`Certifier._path_lp`): what the workers try after `CLOSED_FORM`."""
+"""The profiles whose path comes from an LP (`Certifier._path_iterates`): what the workers try after `CLOSED_FORM`."""
 
 PROFILES = CLOSED_FORM + PATH_PROFILES
 """The witness candidates, in the order they are tried (module docstring)."""
@@ -90,6 +93,13 @@ beyond 0.55 (the bound is 0.45 μ g T², so these are the reaches), and the pool
 
 REACH_MARGIN = 1.05
 """Room beyond `REACH` for the discretisation (explicit Euler, N intervals) and a vertical move's extra support."""
+
+TORQUE_ONLY_FROM = 0.8
+"""Moves (along x or y) beyond this fraction of the friction bound ((N − 1) / (2 N) μ g T², the refutation's
+without its tolerance terms) skip "path" and "tilt" and go straight to "torque": where to try, not a verdict.
+On recorded dynamic-regime pool requests (E1, 543; chosen there) the same 468 were certified at 4.4 ms per
+request against 5.8 ms trying all three; checked on E2 (570): 487 both ways, 4.3 against 5.3 ms. Below, "path"
+(one small LP) and "tilt" certify most requests cheaper than "torque"."""
 
 HOP_MARGIN = 1.1
 """The hop pushes this much harder than the move's horizontal push strictly needs (room for the torques)."""
@@ -129,7 +139,8 @@ the attitude."""
 PATH_TILT_COST = 1e-4
 """Cost of the attitude's second differences against the friction margin in the tilted path's objective."""
 PATH_ITERATIONS = 2
-"""LP solves per request, each with the boxes linearised about the previous solution (the first: the sine path)."""
+"""Most LP solves per request and profile, each with the boxes linearised about the previous solution (the
+first: the sine path); each solution is tested, and the first witness ends the search."""
 PATH_ROOM = 0.05
 """How far (m, rad) a path node may leave the box spanned by the start and the target, beyond the move itself."""
 _DTH = 1e-6
@@ -169,20 +180,23 @@ class Certifier:
         self._fn = self._build()
         self._p, self._q, self._a = np.zeros(tfm.layout.np), np.zeros(3 * (self.n - 1)), np.zeros(3 * (self.n - 1))
         self._z = np.zeros(tfm.layout.nz)
-        self._viol, self._slack = np.zeros(1), np.zeros(1)
+        self._viol, self._slack, self._other = np.zeros(1), np.zeros(1), np.zeros(1)
         self._buf, self._eval = self._fn.buffer()
         for i, a in enumerate((self._p, self._q, self._a)):
             self._buf.set_arg(i, memoryview(a))
-        for i, a in enumerate((self._z, self._viol, self._slack)):
+        for i, a in enumerate((self._z, self._viol, self._slack, self._other)):
             self._buf.set_res(i, memoryview(a))
         self._path, self._forces_lp = SparseLP("certificate_path"), SparseLP("certificate_forces")
+        self._structures: dict[tuple, _PathLP] = {}  # the path LPs' parts per (mode, μ, dt)
 
     def _build(self) -> ca.Function:
-        """(p, q, a) → (z, violation, slack): the candidate whose CoM passes through r_0 + q_k and whose attitude
-        passes through θ_0 + a_k at the interior nodes k = 1..N−1 (q, a: (N − 1) × 3, row-major), for parameters
-        p; the largest violation of any NLP row or bound there, and the smallest slack of the inequality rows and
-        bounds. The velocities are the Euler rows' (v_k = (r_{k+1} − r_k) / dt, ω_k = E(θ_k) (θ_{k+1} − θ_k) / dt,
-        v_N = ω_N = 0), so the state rows hold exactly and q_1 = a_1 = 0 (the start is at rest)."""
+        """(p, q, a) → (z, violation, slack, other): the candidate whose CoM passes through r_0 + q_k and whose
+        attitude passes through θ_0 + a_k at the interior nodes k = 1..N−1 (q, a: (N − 1) × 3, row-major), for
+        parameters p; the largest violation of any NLP row or bound there, the smallest slack of the inequality
+        rows and bounds, and the largest violation of the rows other than the friction rows (where it is within
+        check_tol, only the forces need mending). The velocities are the Euler rows'
+        (v_k = (r_{k+1} − r_k) / dt, ω_k = E(θ_k) (θ_{k+1} − θ_k) / dt, v_N = ω_N = 0), so the state rows hold
+        exactly and q_1 = a_1 = 0 (the start is at rest)."""
         tfm, n = self.tfm, self.n
         cfg, L = tfm.robot.cfg, tfm.layout
         p = ca.SX.sym("p", L.np)
@@ -201,78 +215,92 @@ class Certifier:
             force = (cfg.mass * (v[k + 1] - v[k]) / dt + ca.DM([0.0, 0.0, mg])) / mg  # Σ u_i
             tau_body = inertia * (w[k + 1] - w[k]) / dt + ca.cross(w[k], inertia * w[k])
             tau = rotation(th[k], ca) @ tau_body / mg  # Σ (p_i − r_k) × u_i, world frame
-            forces.append(_least_norm_forces([f - r[k] for f in feet], force, tau))
+            forces.append(_friction_forces([f - r[k] for f in feet], force, tau, p[L.p_mu]))
         z = ca.vertcat(*states, *forces)
         g = tfm._g_fun(z, p)
         lbg, ubg, lbz, ubz = tfm.bounds
-        over = [g[_idx(np.isfinite(ubg))] - ubg[np.isfinite(ubg)], lbg[np.isfinite(lbg)] - g[_idx(np.isfinite(lbg))],
+        other = np.ones(len(lbg), bool)  # every row but the friction rows
+        other[self._fric] = False
+        rows = [g[_idx(np.isfinite(ubg) & other)] - ubg[np.isfinite(ubg) & other],
+                lbg[np.isfinite(lbg) & other] - g[_idx(np.isfinite(lbg) & other)]]
+        over = [g[_idx(np.isfinite(ubg) & ~other)] - ubg[np.isfinite(ubg) & ~other],
+                lbg[np.isfinite(lbg) & ~other] - g[_idx(np.isfinite(lbg) & ~other)],
                 lbz[np.isfinite(lbz)] - z[_idx(np.isfinite(lbz))], z[_idx(np.isfinite(ubz))] - ubz[np.isfinite(ubz)]]
         ineq = lbg < ubg
         hi, lo = np.isfinite(ubg) & ineq, np.isfinite(lbg) & ineq
         slack = [ubg[hi] - g[_idx(hi)], g[_idx(lo)] - lbg[lo], z[_idx(np.isfinite(lbz))] - lbz[np.isfinite(lbz)]]
-        return ca.Function("certificate", [p, q, a], [z, ca.mmax(ca.vertcat(*over)), ca.mmin(ca.vertcat(*slack))])
+        other_max = ca.mmax(ca.vertcat(*rows))
+        return ca.Function("certificate", [p, q, a], [z, ca.fmax(other_max, ca.mmax(ca.vertcat(*over))),
+                                                      ca.mmin(ca.vertcat(*slack)), other_max])
 
-    def _set_path(self, request, mu: float, profile: str) -> bool:
-        """Load the path of one profile into the buffers (p must be loaded); False if the profile has none here
-        (a hop for a move that needs none, a path LP without a solution)."""
+    def _paths(self, request, mu: float, profile: str):
+        """The paths of one profile as (q, a) interior nodes (each (N − 1, 3), relative to the start pose; p must
+        be loaded): one for a closed-form profile (none for a hop of a move that needs none), one per LP solve
+        for a path profile (`_path_iterates`: each re-linearisation gives a new candidate)."""
         if profile in PATH_PROFILES:
-            nodes = self._path_lp(request, mu, profile)
-            if nodes is None:
-                return False
-            self._q[:], self._a[:] = nodes[0].ravel(), nodes[1].ravel()
-            return True
+            yield from self._path_iterates(request, mu, profile)
+            return
         sigma = np.cumsum(self.profiles[profile])[:-1, None]  # progress at the interior nodes 1..N−1
         q = sigma * (np.asarray(request.com1, float) - np.asarray(request.com0, float))
-        self._a[:] = (sigma * (np.asarray(request.euler1, float) - np.asarray(request.euler0, float))).ravel()
+        a = sigma * (np.asarray(request.euler1, float) - np.asarray(request.euler0, float))
         if profile == "hop":
             cfg = self.tfm.robot.cfg
             depth = hop_depth(request, mu, self.n, cfg.gravity)
-            q[:, 2] += hop_heights(depth, self.n, float(request.duration) / self.n, cfg.gravity)
             if depth == 0.0:
-                return False  # a move this short needs no hop: the triangle was the better try
-        self._q[:] = q.ravel()
-        return True
+                return  # a move this short needs no hop: the triangle was the better try
+            q[:, 2] += hop_heights(depth, self.n, float(request.duration) / self.n, cfg.gravity)
+        yield q, a
 
     def candidate(self, request, mu: float, profile: str = "sine") -> np.ndarray:
         """The candidate point of one profile (`PROFILES`) for a request, untested and without the force LP: the
-        profile's path and the least-norm forces, as a decision vector in the NLP's layout (`TFM.unpack` splits
-        it). It may leave the friction pyramids, pull on the ground or, for a request that only passed the
-        kinematic check, violate any inequality row; the dynamics rows hold to round-off (not finite for
-        collinear stance feet). For plans that need a motion without a verdict (deploy.export). A "path" without
-        a solution falls back to the sine."""
+        profile's path (a path profile's last iterate) and the least-norm forces, as a decision vector in the
+        NLP's layout (`TFM.unpack` splits it). It may leave the friction pyramids, pull on the ground or, for a
+        request that only passed the kinematic check, violate any inequality row; the dynamics rows hold to
+        round-off (not finite for collinear stance feet). For plans that need a motion without a verdict
+        (deploy.export). A profile without a path here falls back to the sine."""
         if profile not in PROFILES:
             raise ValueError(f"profile must be one of {list(PROFILES)}, got {profile!r}")
         self._p[:] = self.tfm.parameters(request, mu)
-        if not self._set_path(request, mu, profile):
-            self._set_path(request, mu, "sine")
+        paths = list(self._paths(request, mu, profile)) or list(self._paths(request, mu, "sine"))
+        self._q[:], self._a[:] = paths[-1][0].ravel(), paths[-1][1].ravel()
         self._eval()
         return self._z.copy()
 
     # ----- the test -----------------------------------------------------------------------------------------
     def witness(self, request, mu: float, profiles: tuple[str, ...] | None = None) -> Witness | None:
-        """The first candidate of `profiles` (default `PROFILES`, in that order) that satisfies every NLP row
-        within check_tol, or None."""
+        """The first candidate of `profiles` (default `PROFILES`, in that order; a path profile's iterates in
+        turn) that satisfies every NLP row within check_tol, or None. Profiles are not tried where they cannot
+        or need not help (`REACH`, `TORQUE_ONLY_FROM`)."""
         tol = self.tfm.cfg.check_tol
         self._p[:] = self.tfm.parameters(request, mu)
         move = np.abs(np.asarray(request.com1, float)[:2] - np.asarray(request.com0, float)[:2]).max()
         scale = max(mu, 1e-12) * self.tfm.robot.cfg.gravity * float(request.duration) ** 2
+        torque_only = move > TORQUE_ONLY_FROM * (self.n - 1) / (2 * self.n) * scale
         for name in profiles or PROFILES:
-            if move > REACH_MARGIN * REACH.get(name, math.inf) * scale or not self._set_path(request, mu, name):
+            if move > REACH_MARGIN * REACH.get(name, math.inf) * scale or (torque_only and name in ("path", "tilt")):
                 continue
-            self._eval()
-            violation, slack = float(self._viol[0]), float(self._slack[0])
-            z, used_lp = self._z.copy(), False
-            if not (np.isfinite(violation) and np.all(np.isfinite(z))):
-                continue  # collinear stance feet: no torque about their line
-            if violation > tol and self._only_friction(z, tol):
-                z = self._fix_forces(request, z, mu)
-                if z is None:
-                    continue
-                used_lp = True
-                violation, slack = self._check(z)
-            if violation <= tol:
-                return Witness(z, slack, max(violation, 0.0), name, used_lp)
+            for q, a in self._paths(request, mu, name):
+                self._q[:], self._a[:] = q.ravel(), a.ravel()
+                w = self._test(request, mu, name, tol)
+                if w is not None:
+                    return w
         return None
+
+    def _test(self, request, mu: float, name: str, tol: float) -> Witness | None:
+        """The loaded path's candidate as a `Witness` (its forces mended by the null-space LP where only the
+        friction rows fail), or None."""
+        self._eval()
+        violation, slack = float(self._viol[0]), float(self._slack[0])
+        z, used_lp = self._z.copy(), False
+        if not (np.isfinite(violation) and np.all(np.isfinite(z))):
+            return None  # collinear stance feet: no torque about their line
+        if violation > tol and float(self._other[0]) <= tol:  # only the friction rows (and f_z ≥ 0) fail
+            z = self._fix_forces(request, z, mu)
+            if z is None:
+                return None
+            used_lp = True
+            violation, slack = self._check(z)
+        return Witness(z, slack, max(violation, 0.0), name, used_lp) if violation <= tol else None
 
     def _check(self, z: np.ndarray) -> tuple[float, float]:
         """(largest violation, smallest inequality slack) of the NLP's rows and bounds at z (the TFM's g)."""
@@ -284,19 +312,10 @@ class Certifier:
             slack = min(np.min((ubg - g)[ineq]), np.min((g - lbg)[ineq]), np.min((z - lbz)[np.isfinite(lbz)]))
         return float(viol), float(slack)
 
-    def _only_friction(self, z: np.ndarray, tol: float) -> bool:
-        """True if every row but the friction rows and f_z ≥ 0 holds (so only the forces need mending)."""
-        g = self.tfm.g(z, self._p)
-        lbg, ubg, _, _ = self.tfm.bounds
-        other = np.ones(len(g), bool)
-        other[self._fric] = False
-        return bool(np.all(np.isfinite(z)) and np.all(g[other] <= ubg[other] + tol)
-                    and np.all(g[other] >= lbg[other] - tol))
-
-    def _path_lp(self, request, mu: float, mode: str) -> tuple[np.ndarray, np.ndarray] | None:
+    def _path_iterates(self, request, mu: float, mode: str):
         """The path profiles (`mode`: "path", "tilt" or "torque"): interior CoM and attitude nodes (each (N − 1, 3),
-        relative to the start pose) chosen by a small LP, or None where it finds no path with a non-negative
-        friction margin.
+        relative to the start pose) chosen by a small LP, one pair per LP solve; none once an LP finds no path
+        with a non-negative friction margin.
 
         The LP keeps the net force's rows exact and linearises only the stance boxes in the attitude: its free
         variables are the nodes 2..N−1 (node 1 is the start, at rest) of the CoM r and attitude θ, and t. The net
@@ -304,141 +323,100 @@ class Certifier:
         target is at rest); it maximises t ≤ μ U_z,k − |U_x,k|, μ U_z,k − |U_y,k| (the friction pyramid of the
         net force: necessary for the feet's), keeps U_z,k ≥ PATH_SUPPORT, limits the attitude's second
         differences to PATH_TURN · U_z,k dt² (the feet can only turn a supported body) and keeps the stance boxes,
-        linearised about the previous iterate, PATH_BOX_MARGIN inside; PATH_ITERATIONS re-linearisations. The
-        witness test then checks every row exactly (the feet's forces by the null-space LP), so the
-        linearisation can cost a witness, never a verdict. "path" keeps the attitude on the sine profile (one LP);
-        "tilt" frees it; "torque" also has the feet's forces u_{k,i} as variables, each in its pyramid with margin
-        t, summing to U_k and producing the rotational rows' torque (`_torque_rows`), in place of PATH_TURN."""
+        linearised about the previous iterate, PATH_BOX_MARGIN inside; up to PATH_ITERATIONS re-linearisations
+        (the caller stops at the first iterate that gives a witness). The witness test then checks every row
+        exactly (the feet's forces by the null-space LP), so the linearisation can cost a witness, never a
+        verdict. "path" keeps the attitude on the sine profile (one LP); "tilt" frees it; "torque" also has the
+        feet's forces u_{k,i} as variables, each in its pyramid with margin t, summing to U_k and producing the
+        rotational rows' torque (`_torque_rows`), in place of PATH_TURN. What depends only on (mode, μ, dt) is
+        built once (`_PathLP`); per request only the bounds, the box rows and the torque rows are."""
         n, p, L = self.n, self._p, self.tfm.layout
-        m = n - 2
-        tilt, torque = mode != "path", mode == "torque"
-        fi = 6 * m + 1 + 3 * n  # nodes, t, and |θ''| per interval and axis (the tilt's cost); then the feet's forces
-        nx = fi + (9 * n if torque else 0)
-        g, dt = self.tfm.robot.cfg.gravity, float(request.duration) / n
+        m, tilt = n - 2, mode != "path"
+        dt = float(request.duration) / n
+        s = self._path_structure(mode, mu, dt)
         x0, xT = p[L.p_x0], p[L.p_xT]
         move = np.concatenate([xT[0:3] - x0[0:3], xT[6:9] - x0[6:9]])  # (6,) CoM, then attitude
-        # node offsets from the start, per coordinate c (x, y, z, roll, pitch, yaw): off0[:, c] + sel[c] @ x
-        sel = np.zeros((6, n + 1, nx))
-        for c in range(6):
-            sel[c, 2:n, c * m : (c + 1) * m] = np.eye(m)
-        off0 = np.zeros((n + 1, 6))
+        off0 = np.zeros((n + 1, 6))  # node offsets from the start at x = 0: the target's at node N
         off0[n] = move
-        D = np.zeros((n, n + 1))  # second differences of the nodes over g dt²: the net force minus e_z
-        for k in range(n - 1):
-            D[k, k : k + 3] = (1.0, -2.0, 1.0)
-        D[n - 1, n - 1 : n + 1] = (1.0, -1.0)
-        D /= g * dt * dt
-        acc, acc0 = [D @ sel[c] for c in range(6)], D @ off0
-        tcol, ti = np.zeros(nx), 6 * m
-        tcol[ti] = 1.0
-        rows, lo, hi = [], [], []
-        uz, uz0 = acc[2], 1.0 + acc0[:, 2]  # U_z = uz0 + uz @ x
-        for c in (0, 1):  # ± U_c − μ U_z + t ≤ 0
-            for sign in (1.0, -1.0):
-                rows.append(sign * acc[c] - mu * uz + tcol)
-                lo.append(np.full(n, -np.inf))
-                hi.append(mu * uz0 - sign * acc0[:, c])
-        rows.append(uz)  # U_z ≥ PATH_SUPPORT
-        lo.append(PATH_SUPPORT - uz0)
-        hi.append(np.full(n, np.inf))
-        turn = PATH_TURN / g
-        for j, c in enumerate((3, 4, 5)):  # ± θ''_c − PATH_TURN U_z ≤ 0 and ± θ''_c ≤ s_c
-            epi = np.zeros((n, nx))
-            epi[:, ti + 1 + j * n : ti + 1 + (j + 1) * n] = np.eye(n)
-            for sign in (1.0, -1.0):
-                if not torque:  # (with the feet's forces, the torque rows limit the turn)
-                    rows.append(sign * acc[c] - turn * uz)
-                    lo.append(np.full(n, -np.inf))
-                    hi.append(turn * uz0 - sign * acc0[:, c])
-                rows.append(sign * acc[c] - epi)
-                lo.append(np.full(n, -np.inf))
-                hi.append(-sign * acc0[:, c])
-        if torque:  # Σ_i u_{k,i} = U_k, and each foot's pyramid with margin t
-            force = np.zeros((n, 3, 3, nx))  # [k, i, c]: selects u_{k,i,c}
-            for k in range(n):
-                for i in range(3):
-                    force[k, i, :, fi + 9 * k + 3 * i : fi + 9 * k + 3 * i + 3] = np.eye(3)
-            for c in range(3):
-                rows.append(force[:, :, c].sum(axis=1) - acc[c])
-                lo.append(acc0[:, c] + (c == 2))
-                hi.append(acc0[:, c] + (c == 2))
-            for c in (0, 1):
-                for sign in (1.0, -1.0):
-                    rows.append((sign * force[:, :, c] - mu * force[:, :, 2] + tcol).reshape(3 * n, nx))
-                    lo.append(np.full(3 * n, -np.inf))
-                    hi.append(np.zeros(3 * n))
-        fixed = (np.vstack(rows), np.concatenate(lo), np.concatenate(hi))
+        lo_f = np.where(np.isfinite(s.lo0), s.lo0 + s.lo_move @ move, s.lo0)
+        hi_f = np.where(np.isfinite(s.hi0), s.hi0 + s.hi_move @ move, s.hi0)
         feet = p[L.p_feet].reshape(3, 3)
         centers, halves = p[L.p_centers].reshape(3, 3), p[L.p_halves].reshape(3, 3)
-        rots = p[L.p_rots].reshape(3, 3, 3)
+        scale = p[L.p_rots].reshape(3, 3, 3) / halves[:, :, None]  # box rows over their half-sizes, per foot
         sigma = np.concatenate([[0.0], np.cumsum(self.profiles["sine"])])[:, None]
         nodes = sigma * move  # (N + 1, 6): the first linearisation point, the sine profile
-        lbx = np.concatenate([np.repeat(np.minimum(move, 0.0) - np.abs(move) - PATH_ROOM, m), [-np.inf],
-                              np.zeros(3 * n), np.tile([-np.inf, -np.inf, 0.0], 3 * n if torque else 0)])
-        ubx = np.concatenate([np.repeat(np.maximum(move, 0.0) + np.abs(move) + PATH_ROOM, m), [1.0],
-                              np.full(3 * n, np.inf), np.full(9 * n if torque else 0, np.inf)])
+        lbx = np.concatenate([np.repeat(np.minimum(move, 0.0) - np.abs(move) - PATH_ROOM, m), s.lbx_rest])
+        ubx = np.concatenate([np.repeat(np.maximum(move, 0.0) + np.abs(move) + PATH_ROOM, m), s.ubx_rest])
         if not tilt:  # the attitude follows the sine profile: the boxes are linear in the CoM nodes, no iteration
             lbx[3 * m : 6 * m] = ubx[3 * m : 6 * m] = nodes[2:n, 3:6].T.ravel()
-        cost = -tcol
-        cost[ti + 1 :] = PATH_TILT_COST
+        steps = np.concatenate([np.zeros((1, 3)), _DTH * np.eye(3), -_DTH * np.eye(3)])  # (7, 3)
+        rows, ks = np.zeros((m, 9, s.nx)), np.arange(m)
         for _ in range(PATH_ITERATIONS if tilt else 1):
-            rows, lo, hi = [fixed[0]], [fixed[1]], [fixed[2]]
+            # box rows b(r, θ) ≈ b̄ − M̄ (r − r̄) + Σ_c ∂M/∂θ_c (p − r̄) (θ_c − θ̄_c), within ±(1 − margin), at the
+            # variable nodes 2..N−1 (k below), feet i, box axes a
             th_bar = x0[6:9] + nodes[2:n, 3:6]  # (N − 2, 3), the linearisation point's attitudes
-            steps = np.concatenate([np.zeros((1, 3)), _DTH * np.eye(3), -_DTH * np.eye(3)])  # (7, 3)
             r_ts = rotation(th_bar[None] + steps[:, None]).transpose(0, 1, 3, 2)  # (7, N − 2, 3, 3): R(θ̄ ± h)ᵀ
             d_rts = (r_ts[1:4] - r_ts[4:7]) / (2 * _DTH)  # (3, N − 2, 3, 3): ∂Rᵀ/∂θ_c
-            # box rows b(r, θ) ≈ b̄ − M̄ (r − r̄) + Σ_c ∂M/∂θ_c (p − r̄) (θ_c − θ̄_c), within ±(1 − margin)
-            for k in range(2, n):
-                r_bar, r_t, d_rt = x0[0:3] + nodes[k, 0:3], r_ts[0, k - 2], d_rts[:, k - 2]
-                pos = sel[0:3, k, :]  # (3, nx): r_k − r_0 = off0 + pos @ x
-                att = sel[3:6, k, :]
-                for i in range(3):
-                    scale = rots[i] / halves[i][:, None]
-                    rel = feet[i] - r_bar
-                    b_bar = scale @ (r_t @ rel - centers[i])
-                    jac_att = np.stack([scale @ (d @ rel) for d in d_rt], axis=1)  # (3, 3) ∂b/∂θ
-                    jac_pos = -scale @ r_t
-                    row = jac_pos @ pos + jac_att @ att
-                    const = b_bar - jac_pos @ nodes[k, 0:3] - jac_att @ nodes[k, 3:6]
-                    rows.append(row)
-                    lo.append(-1.0 + PATH_BOX_MARGIN - const)
-                    hi.append(1.0 - PATH_BOX_MARGIN - const)
-            if torque:
-                self._torque_rows(nodes, sel, off0, force, dt, rows, lo, hi)
-            sol = self._path(np.vstack(rows), g=cost, lba=np.concatenate(lo), uba=np.concatenate(hi), lbx=lbx,
-                             ubx=ubx)
+            rel = feet[None] - (x0[0:3] + nodes[2:n, 0:3])[:, None]  # (N − 2, 3, 3): p_i − r̄_k
+            b_bar = np.einsum("iab,kib->kia", scale, np.einsum("kbc,kic->kib", r_ts[0], rel) - centers)
+            jac = np.concatenate([-np.einsum("iab,kbc->kiac", scale, r_ts[0]),  # ∂b/∂r
+                                  np.einsum("iab,ckbd,kid->kiac", scale, d_rts, rel)], axis=-1)  # ∂b/∂θ
+            const = b_bar - np.einsum("kiac,kc->kia", jac, nodes[2:n])
+            jac = jac.reshape(m, 9, 6)
+            for c in range(6):
+                rows[ks, :, c * m + ks] = jac[:, :, c]
+            blocks = [s.matrix, rows.reshape(9 * m, s.nx)]
+            lo = [lo_f, (-1.0 + PATH_BOX_MARGIN - const).ravel()]
+            hi = [hi_f, (1.0 - PATH_BOX_MARGIN - const).ravel()]
+            if mode == "torque":
+                a, b = self._torque_rows(nodes, s, off0, dt)
+                blocks.append(a)
+                lo.append(b)
+                hi.append(b)
+            sol = self._path(np.vstack(blocks), s.pattern, g=s.cost, lba=np.concatenate(lo), uba=np.concatenate(hi),
+                             lbx=lbx, ubx=ubx)
             x = np.asarray(sol["x"]).ravel()
-            if not (self._path.succeeded() and np.all(np.isfinite(x)) and x[ti] >= 0.0):
-                return None
-            nodes = off0 + np.stack([sel[c] @ x for c in range(6)], axis=1)
-        return nodes[1:n, 0:3], nodes[1:n, 3:6]
+            if not (self._path.succeeded() and np.all(np.isfinite(x)) and x[s.ti] >= 0.0):
+                return
+            nodes = off0 + (s.sel @ x).T
+            yield nodes[1:n, 0:3], nodes[1:n, 3:6]
 
-    def _torque_rows(self, nodes, sel, off0, force, dt: float, rows, lo, hi) -> None:
-        """Append the "torque" profile's rotational rows, linearised about the iterate `nodes`: per interval k,
-        Σ_i (p_i − r̄_k) × u_{k,i} = R(θ̄_k) (I α_k + ω̄_k × I ω̄_k) / (m g), with ω_k = E(θ̄_k) (θ_{k+1} − θ_k) / dt
-        (ω_N = 0: the target is at rest) and α_k = (ω_{k+1} − ω_k) / dt linear in the attitude nodes."""
+    def _path_structure(self, mode: str, mu: float, dt: float) -> "_PathLP":
+        """The cached `_PathLP` of (mode, μ, dt)."""
+        key = (mode, float(mu), float(dt))
+        s = self._structures.get(key)
+        if s is None:
+            if len(self._structures) >= 16:
+                self._structures.pop(next(iter(self._structures)))
+            s = self._structures[key] = _PathLP(self.n, mode, mu, dt, self.tfm.robot.cfg.gravity)
+        return s
+
+    def _torque_rows(self, nodes, s: "_PathLP", off0, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The "torque" profile's rotational rows (3N, nx) and their values (3N,), linearised about the iterate
+        `nodes`: per interval k, Σ_i (p_i − r̄_k) × u_{k,i} = R(θ̄_k) (I α_k + ω̄_k × I ω̄_k) / (m g), with
+        ω_k = E(θ̄_k) (θ_{k+1} − θ_k) / dt (ω_N = 0: the target is at rest) and α_k = (ω_{k+1} − ω_k) / dt linear
+        in the attitude nodes."""
         n, p, L, cfg = self.n, self._p, self.tfm.layout, self.tfm.robot.cfg
         x0, feet = p[L.p_x0], p[L.p_feet].reshape(3, 3)
         inertia, mg = np.asarray(cfg.inertia, float), cfg.mass * cfg.gravity
         th = x0[6:9] + nodes[:, 3:6]  # (N + 1, 3)
         rate = euler_rate_matrix(th[:n])  # (N, 3, 3)
-        att = np.stack([sel[3:6, j, :] for j in range(n + 1)])  # (N + 1, 3, nx): θ_j − θ_0 = off0 + att @ x
+        att = s.sel[3:6].transpose(1, 0, 2)  # (N + 1, 3, nx): θ_j − θ_0 = off0 + att @ x
 
         def omega(change):  # ω_0..ω_N (the last 0) for attitude increments (N, 3, ...) between the nodes
             w = np.einsum("kab,kb...->ka...", rate, change) / dt
             return np.concatenate([w, np.zeros((1, *w.shape[1:]))])
 
         w_lin, w_off = omega(att[1:] - att[:-1]), omega(off0[1:, 3:6] - off0[:-1, 3:6])
-        w_bar = omega(nodes[1:, 3:6] - nodes[:-1, 3:6])
-        rot = rotation(th[:n])  # (N, 3, 3)
-        for k in range(n):
-            lever = feet - (x0[0:3] + nodes[k, 0:3])
-            arm = sum(_skew(lever[i]) @ force[k, i] for i in range(3))  # (3, nx): Σ_i (p_i − r̄_k) × u_{k,i}
-            acc_lin = inertia[:, None] * (w_lin[k + 1] - w_lin[k]) / dt
-            acc_off = inertia * (w_off[k + 1] - w_off[k]) / dt + np.cross(w_bar[k], inertia * w_bar[k])
-            rows.append(arm - rot[k] @ acc_lin / mg)
-            lo.append(rot[k] @ acc_off / mg)
-            hi.append(rot[k] @ acc_off / mg)
+        w_bar = omega(nodes[1:, 3:6] - nodes[:-1, 3:6])[:n]
+        levers = _skew(feet[None] - (x0[0:3] + nodes[:n, 0:3])[:, None])  # (N, 3, 3, 3): [k, i] S(p_i − r̄_k)
+        arm = np.zeros((n, 3, n, 9))  # Σ_i (p_i − r̄_k) × u_{k,i}, over the force columns
+        arm[np.arange(n), :, np.arange(n), :] = levers.transpose(0, 2, 1, 3).reshape(n, 3, 9)
+        acc_lin = inertia[:, None] * (w_lin[1:] - w_lin[:-1]) / dt  # (N, 3, nx)
+        acc_off = inertia * (w_off[1:] - w_off[:-1]) / dt + np.cross(w_bar, inertia * w_bar)
+        a = -np.einsum("kab,kbx->kax", rotation(th[:n]), acc_lin) / mg
+        a[:, :, s.fi :] += arm.reshape(n, 3, 9 * n)
+        return a.reshape(3 * n, s.nx), (np.einsum("kab,kb->ka", rotation(th[:n]), acc_off) / mg).ravel()
 
     def _fix_forces(self, request, z: np.ndarray, mu: float) -> np.ndarray | None:
         """z with the forces of every interval that leaves a pyramid replaced by the null-space LP's, or None. An
@@ -469,15 +447,115 @@ class Certifier:
         for j in range(k):
             lhs[N_ROWS * j : N_ROWS * (j + 1), 3 * j : 3 * j + 3] = m @ null[j]
         lhs[:, -1] = -1.0
+        pattern = np.zeros(lhs.shape, bool)  # structural: block-diagonal and the t column
+        for j in range(k):
+            pattern[N_ROWS * j : N_ROWS * (j + 1), 3 * j : 3 * j + 3] = True
+        pattern[:, -1] = True
         cost = np.zeros(3 * k + 1)
         cost[-1] = -1.0
-        sol = self._forces_lp(lhs, g=cost, lba=-(u0 @ m.T).ravel(), uba=np.inf,
+        sol = self._forces_lp(lhs, pattern, g=cost, lba=-(u0 @ m.T).ravel(), uba=np.inf,
                               lbx=np.r_[np.full(3 * k, -10.0), -np.inf], ubx=np.r_[np.full(3 * k, 10.0), 1.0])
         y = np.asarray(sol["x"]).ravel()
         if not np.all(np.isfinite(y)):
             return None
         u = u0 + np.einsum("kab,kb->ka", null, y[:-1].reshape(k, 3))
         return u if _pyramid_margin(u, mu).min() >= 0.0 else None
+
+
+class _PathLP:
+    """What a path LP (`Certifier._path_iterates`) of one mode needs that depends only on (mode, μ, dt): the
+    variable layout, the node selectors, the rows that do not depend on the request (the net force's friction
+    and support rows, the attitude's turn and cost rows, and for "torque" the feet's force sums and pyramids)
+    and their bounds as affine functions of the move (start → target, CoM and attitude)."""
+
+    def __init__(self, n: int, mode: str, mu: float, dt: float, gravity: float):
+        m, torque = n - 2, mode == "torque"
+        self.gravity = gravity
+        self.ti = 6 * m  # t; the nodes (per coordinate, nodes 2..N−1) come first
+        self.fi = self.ti + 1 + 3 * n  # then |θ''| per interval and axis (the tilt's cost), then the feet's forces
+        self.nx = nx = self.fi + (9 * n if torque else 0)
+        self.sel = np.zeros((6, n + 1, nx))  # node offsets from the start, per coordinate: off0 + sel @ x
+        for c in range(6):
+            self.sel[c, 2:n, c * m : (c + 1) * m] = np.eye(m)
+        D = np.zeros((n, n + 1))  # second differences of the nodes over g dt²: the net force minus e_z
+        for k in range(n - 1):
+            D[k, k : k + 3] = (1.0, -2.0, 1.0)
+        D[n - 1, n - 1 : n + 1] = (1.0, -1.0)
+        D /= gravity * dt * dt
+        acc = [D @ self.sel[c] for c in range(6)]
+        # the rows' bounds are affine in the move (the node offsets at x = 0 are the target's, at node N)
+        self.matrix, self.lo0, self.hi0 = self._rows(acc, np.zeros((n, 6)), mu, torque)
+        self.lo_move, self.hi_move = np.zeros((len(self.lo0), 6)), np.zeros((len(self.lo0), 6))
+        for c in range(6):
+            _, lo, hi = self._rows(acc, np.outer(D[:, n], np.eye(6)[c]), mu, torque)
+            with np.errstate(invalid="ignore"):
+                self.lo_move[:, c] = np.where(np.isfinite(self.lo0), lo - self.lo0, 0.0)
+                self.hi_move[:, c] = np.where(np.isfinite(self.hi0), hi - self.hi0, 0.0)
+        self.cost = np.zeros(nx)
+        self.cost[self.ti] = -1.0
+        self.cost[self.ti + 1 :] = PATH_TILT_COST
+        self.lbx_rest = np.concatenate([[-np.inf], np.zeros(3 * n),  # the variables' bounds after the nodes'
+                                        np.tile([-np.inf, -np.inf, 0.0], 3 * n if torque else 0)])
+        self.ubx_rest = np.concatenate([[1.0], np.full(3 * n, np.inf), np.full(9 * n if torque else 0, np.inf)])
+        # the structural pattern of the whole matrix (`SparseLP`): the rows above, then the box rows (node k's
+        # six coordinates), then for "torque" the rotational rows (the attitudes of nodes k..k+2, interval k's
+        # forces)
+        box = np.zeros((m, 9, nx), bool)
+        for c in range(6):
+            box[np.arange(m), :, c * m + np.arange(m)] = True
+        blocks = [self.matrix != 0, box.reshape(9 * m, nx)]
+        if torque:
+            node_att = self.sel[3:6].any(axis=0)  # (N + 1, nx): node j's attitude columns
+            rot = np.zeros((n, 3, nx), bool)
+            for k in range(n):
+                rot[k] = node_att[k : k + 3].any(axis=0)
+                rot[k, :, self.fi + 9 * k : self.fi + 9 * (k + 1)] = True
+            blocks.append(rot.reshape(3 * n, nx))
+        self.pattern = np.vstack(blocks)
+
+    def _rows(self, acc, acc0, mu: float, torque: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(matrix, lower, upper) of the request-independent rows, for the node offsets' second differences acc0
+        (N, 6) at x = 0."""
+        n, nx, ti, fi = acc0.shape[0], self.nx, self.ti, self.fi
+        tcol = np.zeros(nx)
+        tcol[ti] = 1.0
+        rows, lo, hi = [], [], []
+        uz, uz0 = acc[2], 1.0 + acc0[:, 2]  # U_z = uz0 + uz @ x
+        for c in (0, 1) if not torque else ():  # ± U_c − μ U_z + t ≤ 0 (the feet's pyramids imply it for t ≥ 0)
+            for sign in (1.0, -1.0):
+                rows.append(sign * acc[c] - mu * uz + tcol)
+                lo.append(np.full(n, -np.inf))
+                hi.append(mu * uz0 - sign * acc0[:, c])
+        rows.append(uz)  # U_z ≥ PATH_SUPPORT
+        lo.append(PATH_SUPPORT - uz0)
+        hi.append(np.full(n, np.inf))
+        turn = PATH_TURN / self.gravity
+        for j, c in enumerate((3, 4, 5)):  # ± θ''_c − PATH_TURN U_z ≤ 0 and ± θ''_c ≤ s_c
+            epi = np.zeros((n, nx))
+            epi[:, ti + 1 + j * n : ti + 1 + (j + 1) * n] = np.eye(n)
+            for sign in (1.0, -1.0):
+                if not torque:  # (with the feet's forces, the torque rows limit the turn)
+                    rows.append(sign * acc[c] - turn * uz)
+                    lo.append(np.full(n, -np.inf))
+                    hi.append(turn * uz0 - sign * acc0[:, c])
+                rows.append(sign * acc[c] - epi)
+                lo.append(np.full(n, -np.inf))
+                hi.append(-sign * acc0[:, c])
+        if torque:  # Σ_i u_{k,i} = U_k, and each foot's pyramid with margin t
+            force = np.zeros((n, 3, 3, nx))  # [k, i, c]: selects u_{k,i,c}
+            for k in range(n):
+                for i in range(3):
+                    force[k, i, :, fi + 9 * k + 3 * i : fi + 9 * k + 3 * i + 3] = np.eye(3)
+            for c in range(3):
+                rows.append(force[:, :, c].sum(axis=1) - acc[c])
+                lo.append(acc0[:, c] + (c == 2))
+                hi.append(acc0[:, c] + (c == 2))
+            for c in (0, 1):
+                for sign in (1.0, -1.0):
+                    rows.append((sign * force[:, :, c] - mu * force[:, :, 2] + tcol).reshape(3 * n, nx))
+                    lo.append(np.full(3 * n, -np.inf))
+                    hi.append(np.zeros(3 * n))
+        return np.vstack(rows), np.concatenate(lo), np.concatenate(hi)
 
 
 def _pyramid_rows(mu: float) -> np.ndarray:
@@ -515,6 +593,54 @@ def _least_norm_forces(q: list, force, tau):
     cols = [ca.cross(rows[1], rows[2]), ca.cross(rows[2], rows[0]), ca.cross(rows[0], rows[1])]  # adj(M) (M = Mᵀ)
     lam = (cols[0] * rhs[0] + cols[1] * rhs[1] + cols[2] * rhs[2]) / ca.dot(rows[0], cols[0])
     return ca.vertcat(*[force / 3 - ca.cross(ei, lam) for ei in e])
+
+
+def _friction_forces(q: list, force, tau, mu):
+    """The scaled forces of one interval in the candidate: the least-norm ones (`_least_norm_forces`), unless they
+    leave a friction pyramid and the aligned ones below have a larger worst pyramid margin. Aligned: the least-norm
+    forces plus the internal forces (along the lines between the feet: no net force, no torque) that bring each
+    foot's force closest, in the least-squares sense, to the net force's direction (u_i,xy ≈ c u_i,z with
+    c = U_xy / U_z), which lies in every foot's pyramid when the net force lies in the net pyramid. In the dynamic
+    regime they leave the closed-form candidates only the friction rows to fail in 4 % of the attempts where
+    the null-space LP is needed (782 of 818 the LP mends, none it cannot). Both satisfy the same wrench rows, so
+    the choice changes no row but the pyramids'."""
+    u = _least_norm_forces(q, force, tau)
+    c = ca.vertcat(force[0], force[1]) / force[2]
+    basis = [(0, 1), (1, 2), (2, 0)]  # internal force y_j (q_a − q_b) on foot a, its opposite on foot b
+    cols = []
+    for a, b in basis:
+        col = [ca.DM.zeros(3)] * 3
+        col[a], col[b] = q[a] - q[b], q[b] - q[a]
+        cols.append(ca.vertcat(*col))
+    null = ca.horzcat(*cols)  # (9, 3)
+    proj = ca.SX.zeros(6, 9)  # u_i,xy − c u_i,z per foot
+    for i in range(3):
+        proj[2 * i, 3 * i], proj[2 * i, 3 * i + 2] = 1.0, -c[0]
+        proj[2 * i + 1, 3 * i + 1], proj[2 * i + 1, 3 * i + 2] = 1.0, -c[1]
+    a_mat = proj @ null
+    y = _solve3(a_mat.T @ a_mat, -(a_mat.T @ (proj @ u)))
+    aligned = u + null @ y
+    worst = [ca.mmin(_pyramid_margins(v, mu)) for v in (u, aligned)]
+    finite = [ca.logic_and(y[j] == y[j], ca.fabs(y[j]) < 1e30) for j in range(3)]  # fmin drops NaNs: test y
+    better = ca.logic_and(ca.logic_and(worst[0] < 0, worst[1] > worst[0]),
+                          ca.logic_and(force[2] > 0, ca.logic_and(finite[0], ca.logic_and(finite[1], finite[2]))))
+    return ca.if_else(better, aligned, u)
+
+
+def _pyramid_margins(u, mu):
+    """The 15 pyramid margins (μ u_z ∓ u_x, μ u_z ∓ u_y, u_z per foot) of scaled forces u (9,), symbolic."""
+    rows = []
+    for i in range(3):
+        x, y, z = u[3 * i], u[3 * i + 1], u[3 * i + 2]
+        rows += [mu * z - x, mu * z + x, mu * z - y, mu * z + y, z]
+    return ca.vertcat(*rows)
+
+
+def _solve3(m, rhs):
+    """m⁻¹ rhs for a symmetric 3 × 3 m by its adjugate (not finite where m is singular)."""
+    rows = [m[0, :].T, m[1, :].T, m[2, :].T]
+    cols = [ca.cross(rows[1], rows[2]), ca.cross(rows[2], rows[0]), ca.cross(rows[0], rows[1])]
+    return (cols[0] * rhs[0] + cols[1] * rhs[1] + cols[2] * rhs[2]) / ca.dot(rows[0], cols[0])
 
 
 def _skew(a: np.ndarray) -> np.ndarray:

@@ -169,3 +169,33 @@ def _boundary_set(reference: TFM, robot: Hexapod) -> list[tuple[TransitionReques
     from tests.test_tfm import near_boundary_set
 
     return [(r, None) for r, _ in near_boundary_set(reference, robot, n_cases=10, per_case=6, seed=3)]
+
+
+def test_the_regime_closed_form_witnesses_rarely_need_the_force_lp():
+    """Where friction binds, the least-norm forces of a closed-form path often leave a foot's pyramid although
+    the net force is inside its own; the aligned internal forces (`_friction_forces`) mend that in closed form,
+    so the null-space LP (~1 ms, on the actor's thread) is left only a few of the actors' witnesses (before
+    them: more than half). Every witness is a real feasible point of the NLP."""
+    from feasibility_workers.tfm import CLOSED_FORM
+
+    robot = regime_robot("dynamic")
+    tfm = TFM(robot)
+    requests = [r for r in record_requests(400, seed=5, robot=robot)
+                if tfm._pre_check(r) is None and tfm._refute(r, None) is None]
+    found = [(r, w) for r, w in ((r, tfm.witness(r, profiles=CLOSED_FORM)) for r in requests) if w is not None]
+    assert len(found) >= 100
+    assert sum(w.lp for _, w in found) <= 0.1 * len(found)
+    for r, w in found:
+        assert_is_witness(tfm, r, w)
+
+
+def test_a_matrix_outside_its_named_pattern_is_refused():
+    from feasibility_workers.lp import SparseLP
+
+    lp = SparseLP("pattern_check")
+    a = np.array([[1.0, 2.0], [0.0, 1.0]])
+    kwargs = dict(g=np.array([1.0, 1.0]), lba=np.array([1.0, 0.5]), uba=np.array([10.0, 10.0]),
+                  lbx=np.zeros(2), ubx=np.full(2, 10.0))
+    assert float(lp(a, a != 0, **kwargs)["cost"]) == pytest.approx(float(lp(a, **kwargs)["cost"]))
+    with pytest.raises(ValueError, match="outside the pattern"):
+        lp(a, np.eye(2, dtype=bool), **kwargs)
