@@ -179,24 +179,24 @@ class Certifier:
         self._fric = slice(len(tfm.bounds[0]) - 12 * self.n, len(tfm.bounds[0]))  # the friction rows come last in g
         self._fn = self._build()
         self._p, self._q, self._a = np.zeros(tfm.layout.np), np.zeros(3 * (self.n - 1)), np.zeros(3 * (self.n - 1))
-        self._z = np.zeros(tfm.layout.nz)
+        self._z, self._z_ln = np.zeros(tfm.layout.nz), np.zeros(tfm.layout.nz)
         self._viol, self._slack, self._other = np.zeros(1), np.zeros(1), np.zeros(1)
         self._buf, self._eval = self._fn.buffer()
         for i, a in enumerate((self._p, self._q, self._a)):
             self._buf.set_arg(i, memoryview(a))
-        for i, a in enumerate((self._z, self._viol, self._slack, self._other)):
+        for i, a in enumerate((self._z, self._viol, self._slack, self._other, self._z_ln)):
             self._buf.set_res(i, memoryview(a))
         self._path, self._forces_lp = SparseLP("certificate_path"), SparseLP("certificate_forces")
         self._structures: dict[tuple, _PathLP] = {}  # the path LPs' parts per (mode, μ, dt)
 
     def _build(self) -> ca.Function:
-        """(p, q, a) → (z, violation, slack, other): the candidate whose CoM passes through r_0 + q_k and whose
+        """(p, q, a) → (z, violation, slack, other, z_ln): the candidate whose CoM passes through r_0 + q_k and whose
         attitude passes through θ_0 + a_k at the interior nodes k = 1..N−1 (q, a: (N − 1) × 3, row-major), for
         parameters p; the largest violation of any NLP row or bound there, the smallest slack of the inequality
         rows and bounds, and the largest violation of the rows other than the friction rows (where it is within
-        check_tol, only the forces need mending). The velocities are the Euler rows'
-        (v_k = (r_{k+1} − r_k) / dt, ω_k = E(θ_k) (θ_{k+1} − θ_k) / dt, v_N = ω_N = 0), so the state rows hold
-        exactly and q_1 = a_1 = 0 (the start is at rest)."""
+        check_tol, only the forces need mending), and the same candidate with the least-norm forces throughout.
+        The velocities are the Euler rows' (v_k = (r_{k+1} − r_k) / dt, ω_k = E(θ_k) (θ_{k+1} − θ_k) / dt,
+        v_N = ω_N = 0), so the state rows hold exactly and q_1 = a_1 = 0 (the start is at rest)."""
         tfm, n = self.tfm, self.n
         cfg, L = tfm.robot.cfg, tfm.layout
         p = ca.SX.sym("p", L.np)
@@ -210,12 +210,13 @@ class Certifier:
         v = [(r[k + 1] - r[k]) / dt for k in range(n)] + [ca.DM.zeros(3)]
         w = [euler_rate_matrix(th[k], ca) @ (th[k + 1] - th[k]) / dt for k in range(n)] + [ca.DM.zeros(3)]
         states = [ca.vertcat(r[k], v[k], th[k], w[k]) for k in range(1, n)]
-        forces = []
+        forces, least_norm = [], []
         for k in range(n):
             force = (cfg.mass * (v[k + 1] - v[k]) / dt + ca.DM([0.0, 0.0, mg])) / mg  # Σ u_i
             tau_body = inertia * (w[k + 1] - w[k]) / dt + ca.cross(w[k], inertia * w[k])
             tau = rotation(th[k], ca) @ tau_body / mg  # Σ (p_i − r_k) × u_i, world frame
-            forces.append(_friction_forces([f - r[k] for f in feet], force, tau, p[L.p_mu]))
+            least_norm.append(_least_norm_forces([f - r[k] for f in feet], force, tau))
+            forces.append(_friction_forces([f - r[k] for f in feet], least_norm[-1], force, p[L.p_mu]))
         z = ca.vertcat(*states, *forces)
         g = tfm._g_fun(z, p)
         lbg, ubg, lbz, ubz = tfm.bounds
@@ -231,7 +232,8 @@ class Certifier:
         slack = [ubg[hi] - g[_idx(hi)], g[_idx(lo)] - lbg[lo], z[_idx(np.isfinite(lbz))] - lbz[np.isfinite(lbz)]]
         other_max = ca.mmax(ca.vertcat(*rows))
         return ca.Function("certificate", [p, q, a], [z, ca.fmax(other_max, ca.mmax(ca.vertcat(*over))),
-                                                      ca.mmin(ca.vertcat(*slack)), other_max])
+                                                      ca.mmin(ca.vertcat(*slack)), other_max,
+                                                      ca.vertcat(*states, *least_norm)])
 
     def _paths(self, request, mu: float, profile: str):
         """The paths of one profile as (q, a) interior nodes (each (N − 1, 3), relative to the start pose; p must
@@ -252,8 +254,8 @@ class Certifier:
         yield q, a
 
     def candidate(self, request, mu: float, profile: str = "sine") -> np.ndarray:
-        """The candidate point of one profile (`PROFILES`) for a request, untested and without the force LP: the
-        profile's path (a path profile's last iterate) and the least-norm forces, as a decision vector in the
+        """The candidate point of one profile (`PROFILES`) for a request, untested: the profile's path (a path
+        profile's last iterate) and the least-norm forces (neither aligned nor mended), as a decision vector in the
         NLP's layout (`TFM.unpack` splits it). It may leave the friction pyramids, pull on the ground or, for a
         request that only passed the kinematic check, violate any inequality row; the dynamics rows hold to
         round-off (not finite for collinear stance feet). For plans that need a motion without a verdict
@@ -264,7 +266,7 @@ class Certifier:
         paths = list(self._paths(request, mu, profile)) or list(self._paths(request, mu, "sine"))
         self._q[:], self._a[:] = paths[-1][0].ravel(), paths[-1][1].ravel()
         self._eval()
-        return self._z.copy()
+        return self._z_ln.copy()
 
     # ----- the test -----------------------------------------------------------------------------------------
     def witness(self, request, mu: float, profiles: tuple[str, ...] | None = None) -> Witness | None:
@@ -595,16 +597,15 @@ def _least_norm_forces(q: list, force, tau):
     return ca.vertcat(*[force / 3 - ca.cross(ei, lam) for ei in e])
 
 
-def _friction_forces(q: list, force, tau, mu):
-    """The scaled forces of one interval in the candidate: the least-norm ones (`_least_norm_forces`), unless they
-    leave a friction pyramid and the aligned ones below have a larger worst pyramid margin. Aligned: the least-norm
-    forces plus the internal forces (along the lines between the feet: no net force, no torque) that bring each
-    foot's force closest, in the least-squares sense, to the net force's direction (u_i,xy ≈ c u_i,z with
-    c = U_xy / U_z), which lies in every foot's pyramid when the net force lies in the net pyramid. In the dynamic
-    regime they leave the closed-form candidates only the friction rows to fail in 4 % of the attempts where
-    the null-space LP is needed (782 of 818 the LP mends, none it cannot). Both satisfy the same wrench rows, so
-    the choice changes no row but the pyramids'."""
-    u = _least_norm_forces(q, force, tau)
+def _friction_forces(q: list, u, force, mu):
+    """The scaled forces of one interval in the candidate: the least-norm ones u (`_least_norm_forces`, for the
+    net force `force`), unless they leave a friction pyramid and the aligned ones have a larger worst pyramid
+    margin. Aligned: u plus the internal forces (along the lines between the feet: no net force, no torque) that
+    bring each foot's force closest, in the least-squares sense, to the net force's direction (u_i,xy ≈ c u_i,z,
+    c = U_xy / U_z); a foot force parallel to the net force is inside its pyramid whenever the net force is
+    inside the net pyramid. Of 2,782 closed-form candidates of recorded dynamic-regime requests whose least-norm
+    forces failed only the pyramids, the null-space LP mended 818; the aligned forces fit 782 of those, and none
+    of the others. Both satisfy the same wrench rows, so the choice changes no row but the pyramids'."""
     c = ca.vertcat(force[0], force[1]) / force[2]
     basis = [(0, 1), (1, 2), (2, 0)]  # internal force y_j (q_a − q_b) on foot a, its opposite on foot b
     cols = []
