@@ -175,7 +175,7 @@ def test_the_regime_closed_form_witnesses_rarely_need_the_force_lp():
     """Where friction binds, the least-norm forces of a closed-form path often leave a foot's pyramid although
     the net force is inside its own; the aligned internal forces (`_friction_forces`) mend that in closed form,
     so the null-space LP (~1 ms, on the actor's thread) is left only a few of the actors' witnesses (before
-    them: more than half). Every witness is a real feasible point of the NLP."""
+    them: 103 of these 287). Every witness is a real feasible point of the NLP."""
     from feasibility_workers.tfm import CLOSED_FORM
 
     robot = regime_robot("dynamic")
