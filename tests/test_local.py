@@ -92,8 +92,10 @@ def gone(pid: int) -> bool:
 
 
 def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
-    # --no-actor-certificate: every kinematically valid step travels to the pool (the workers certify it there)
-    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "256", "--no-actor-certificate",
+    # --no-actor-certificate: every kinematically valid step travels to the pool (the workers certify it there).
+    # 512 steps: the run must outlast a worker's 1 s metrics window with served requests, or no solve time
+    # reaches the learner (256 steps of ~1 ms requests took under a second and failed that way once)
+    run = Launcher(tmp_path, "--workers", "2", "--total-steps", "512", "--no-actor-certificate",
                    "--final-eval", "2")
     try:
         code = run.wait(400)
@@ -103,11 +105,12 @@ def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
         assert all(gone(p) for p in pids.values()), "no process left behind"
     finally:
         run.kill()
-    assert "tensorboard --logdir" in run.output and "[local] upd    4" in run.output
+    printed = "".join(run.lines)
+    assert "tensorboard --logdir" in printed and re.search(r"\[local\] upd +\d+ \| steps", printed), run.output
     tags = read_scalars(tmp_path / "run")
     missing = (LEARNER_TAGS | POOL_TAGS) - set(tags)
     assert not missing, f"missing {missing}; have {sorted(tags)}"
-    assert [e.step for e in tags["loss/policy"]] == [64, 128, 192, 256]
+    assert [e.step for e in tags["loss/policy"]] == list(range(64, 513, 64))
     assert max(e.value for e in tags["pool/workers_alive"]) == 2
     assert max(e.value for e in tags["perf/feasibility_requests_s"]) > 0
     assert max(e.value for e in tags["tfm/certified_share"]) > 0.5  # the workers' certificate decided most
@@ -117,7 +120,7 @@ def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     assert all(c["exit_code"] == 0 for c in summary["children"].values()), summary["children"]
     assert set(summary["steady"]["cpu_s"]) == {"router", "learner", "actor", "worker"}
     state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
-    assert state["counters"]["updates"] == 4 and state["extra"]["counters"]["env_steps"] == 256
+    assert state["counters"]["updates"] == 8 and state["extra"]["counters"]["env_steps"] == 512
     assert state["extra"]["env"] == {"cramped_landing": 0.25, "robot.box_count": 2,  # the switches it trained under
                                      "terrain.height_range": 0.02}
     held = summary["held_out"]  # the final policy on a held-out seed, printed beside the paper's row
