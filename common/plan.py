@@ -19,7 +19,7 @@ Version 2 adds to every step a "motion" (the transition from the previous pose t
 time t_k; N intervals; M = 4 N + 1 swing samples) and a top-level "motion_check" (the `check_plan` report):
 
     stage          "certificate" | "nlp" (the TFM stage whose witness this is) | "unchecked" (kinematic-only plan)
-    profile        certificate: "sine" | "triangle" | "hop" | "path" | "tilt"; "nlp"; unchecked: "sine, least-norm forces"
+    profile        certificate: "sine" | "triangle" | "hop" | "path" | "tilt" | "torque"; "nlp"; unchecked: "sine, least-norm forces"
     checked        true iff the TFM accepted the transition and this motion is its witness
     tfm_feasible   kinematic-only plans: the full TFM's verdict on the transition; null for TFM plans
     t              (N+1,) s from the start of the transition, t_0 = 0, t_N = duration

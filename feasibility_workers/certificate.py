@@ -215,8 +215,9 @@ class Certifier:
             force = (cfg.mass * (v[k + 1] - v[k]) / dt + ca.DM([0.0, 0.0, mg])) / mg  # Σ u_i
             tau_body = inertia * (w[k + 1] - w[k]) / dt + ca.cross(w[k], inertia * w[k])
             tau = rotation(th[k], ca) @ tau_body / mg  # Σ (p_i − r_k) × u_i, world frame
-            least_norm.append(_least_norm_forces([f - r[k] for f in feet], force, tau))
-            forces.append(_friction_forces([f - r[k] for f in feet], least_norm[-1], force, p[L.p_mu]))
+            levers = [f - r[k] for f in feet]
+            least_norm.append(_least_norm_forces(levers, force, tau))
+            forces.append(_friction_forces(levers, least_norm[-1], force, p[L.p_mu]))
         z = ca.vertcat(*states, *forces)
         g = tfm._g_fun(z, p)
         lbg, ubg, lbz, ubz = tfm.bounds
@@ -590,10 +591,7 @@ def _least_norm_forces(q: list, force, tau):
     qbar = (q[0] + q[1] + q[2]) / 3
     e = [qi - qbar for qi in q]
     m = sum(ca.dot(ei, ei) * ca.DM.eye(3) - ei @ ei.T for ei in e)
-    rhs = tau - ca.cross(qbar, force)
-    rows = [m[0, :].T, m[1, :].T, m[2, :].T]
-    cols = [ca.cross(rows[1], rows[2]), ca.cross(rows[2], rows[0]), ca.cross(rows[0], rows[1])]  # adj(M) (M = Mᵀ)
-    lam = (cols[0] * rhs[0] + cols[1] * rhs[1] + cols[2] * rhs[2]) / ca.dot(rows[0], cols[0])
+    lam = _solve3(m, tau - ca.cross(qbar, force))
     return ca.vertcat(*[force / 3 - ca.cross(ei, lam) for ei in e])
 
 
@@ -640,7 +638,7 @@ def _pyramid_margins(u, mu):
 def _solve3(m, rhs):
     """m⁻¹ rhs for a symmetric 3 × 3 m by its adjugate (not finite where m is singular)."""
     rows = [m[0, :].T, m[1, :].T, m[2, :].T]
-    cols = [ca.cross(rows[1], rows[2]), ca.cross(rows[2], rows[0]), ca.cross(rows[0], rows[1])]
+    cols = [ca.cross(rows[1], rows[2]), ca.cross(rows[2], rows[0]), ca.cross(rows[0], rows[1])]  # adj(m) (m = mᵀ)
     return (cols[0] * rhs[0] + cols[1] * rhs[1] + cols[2] * rhs[2]) / ca.dot(rows[0], cols[0])
 
 

@@ -93,8 +93,8 @@ def gone(pid: int) -> bool:
 
 def test_short_tfm_run_exits_cleanly_with_learner_and_pool_scalars(tmp_path):
     # --no-actor-certificate: every kinematically valid step travels to the pool (the workers certify it there).
-    # 512 steps: the run must outlast a worker's 1 s metrics window with served requests, or no solve time
-    # reaches the learner (256 steps of ~1 ms requests took under a second and failed that way once)
+    # 512 steps: with 256 a full-suite run once had no pool/solve_p50_s (no worker metrics window with served
+    # requests reached the learner before its last update; workers report every 1 s)
     run = Launcher(tmp_path, "--workers", "2", "--total-steps", "512", "--no-actor-certificate",
                    "--final-eval", "2")
     try:
