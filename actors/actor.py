@@ -84,10 +84,11 @@ class LocalFeasibility:
 
 class PoolFeasibility:
     """The remote TFM: the stages before the NLP here (`pre_decide(request)` → a result, or None when only the
-    NLP can decide), then the `Dispatcher` for the requests they leave open."""
+    NLP can decide), then the `Dispatcher` for the requests they leave open. closed_form_tried: pre_decide tries
+    the closed-form certificate profiles (so the workers need not try them again)."""
 
-    def __init__(self, dispatcher, pre_decide):
-        self.dispatcher, self.pre_decide = dispatcher, pre_decide
+    def __init__(self, dispatcher, pre_decide, closed_form_tried: bool = False):
+        self.dispatcher, self.pre_decide, self.closed_form_tried = dispatcher, pre_decide, closed_form_tried
         self._local = LocalFeasibility(pre_decide)
         self.remote = 0
 
@@ -95,7 +96,7 @@ class PoolFeasibility:
         pre = self.pre_decide(request)
         if pre is None:  # only the NLP is left to decide: a worker's job
             self.remote += 1
-            self.dispatcher.submit(rid, request)
+            self.dispatcher.submit(rid, request, self.closed_form_tried)
         else:
             self._local._done.append((rid, pre))
             self._local.submitted += 1
@@ -383,7 +384,8 @@ def main(argv=None) -> int:
             from actors.dispatcher import Dispatcher
 
             dispatcher = Dispatcher(bus, run, rc.bus)
-            feas = PoolFeasibility(dispatcher, functools.partial(tfm.pre_decide, certify=rc.bus.actor_certificate))
+            feas = PoolFeasibility(dispatcher, functools.partial(tfm.pre_decide, certify=rc.bus.actor_certificate),
+                                   closed_form_tried=rc.bus.actor_certificate and tfm.certifier is not None)
         else:
             feas = LocalFeasibility(tfm.kinematic_check)
         actor = Actor(env_cfg, aid, make_actor(rc.policy()), feas, lambda m: ship(bus, run, actor, pub, m),

@@ -67,6 +67,8 @@ class _Entry:
     rid: object
     request: TransitionRequest
     t_submit: float
+    closed_form_tried: bool = False
+    """Sent with each dispatch (`FeasibilityRequest.closed_form_tried`)."""
     attempt: int = -1
     """Number of the latest dispatch (0 for the first)."""
     failures: int = 0
@@ -113,13 +115,14 @@ class Dispatcher:
             self._set_alive(P.keys.worker_id(key), True)
 
     # ----- public API ---------------------------------------------------------------------------------------------
-    def submit(self, request_id, request: TransitionRequest) -> None:
+    def submit(self, request_id, request: TransitionRequest, closed_form_tried: bool = False) -> None:
         """Queue one request; its result comes back once, from `poll()`. request_id (int or str) must not be in
-        flight already."""
+        flight already. closed_form_tried: the caller's `TFM.pre_decide` found no closed-form witness (the
+        worker then skips those profiles)."""
         with self._lock:
             if request_id in self._entries:
                 raise ValueError(f"request id {request_id!r} is already in flight")
-            self._entries[request_id] = _Entry(request_id, request, time.monotonic())
+            self._entries[request_id] = _Entry(request_id, request, time.monotonic(), closed_form_tried)
             self._waiting.append(request_id)
             self.submitted += 1
             self._pump()
@@ -264,7 +267,7 @@ class Dispatcher:
             sent.append((e, e.attempt))
         w.outstanding += 1
         w.sent += len(entries)
-        msgs = [P.FeasibilityRequest.of(e.rid, e.request, a) for e, a in sent]
+        msgs = [P.FeasibilityRequest.of(e.rid, e.request, a, e.closed_form_tried) for e, a in sent]
         payload = P.encode(msgs[0] if len(msgs) == 1 else P.FeasibilityBatch.of(msgs))
         ev, replies = self._events, []
         on_done = lambda: ev.put(("done", sent, w, replies))  # noqa: E731

@@ -105,7 +105,7 @@ def measure_pool(n_requests: int, concurrency: int, rounds: int) -> dict:
     with router(endpoint) as hub:
         for k in range(rounds):
             for m in (1, 2):
-                runs[m].append(r := pool_bench(endpoint, m, requests, concurrency, hub=hub))
+                runs[m].append(r := pool_bench(endpoint, m, requests, concurrency, hub=hub, closed_form_tried=True))
                 print(f"[pipeline] pool round {k + 1}/{rounds} w{m}: {r['req_s']:.1f} req/s "
                       f"(other load {r['other_load_cores']:.2f} cores)", flush=True)
     out = {m: sorted(rs, key=lambda r: r["req_s"])[len(rs) // 2] for m, rs in runs.items()}

@@ -10,7 +10,8 @@ decide, each a solve on the worker); `--source recorded` replays what the pile M
 certified, so it measures the bus more than the solver), `--source synthetic` the flat-ground `make_requests`.
 `--regime dynamic` (common.config.REGIMES) starts the workers in that regime and replays its MDP's proposals:
 `--source nlp` those the actors' stages (refutation, closed-form certificate) leave to the pool, which decides
-them with its path LPs or the NLP, `--source recorded` all that pass the endpoint check; the summary's `stages`
+them with its path LPs or the NLP (sent, as actors send them, marked `closed_form_tried`: the workers skip the
+closed-form profiles), `--source recorded` all that pass the endpoint check; the summary's `stages`
 says how the pool decided them.
 
 The load generator is the router: its `Dispatcher` runs on the router's own session, so a request crosses one
@@ -65,12 +66,13 @@ def stop_workers(procs: list[subprocess.Popen], timeout: float = 10.0) -> list[i
     return codes
 
 
-def replay(dispatcher, requests: list[TransitionRequest], concurrency: int) -> tuple[float, dict, dict]:
+def replay(dispatcher, requests: list[TransitionRequest], concurrency: int, closed_form_tried: bool = False
+           ) -> tuple[float, dict, dict]:
     """Send every request with at most `concurrency` outstanding; (wall time s, reason counts, stage counts)."""
     t0, nxt, done, reasons, stages = time.perf_counter(), 0, 0, {}, {}
     while done < len(requests):
         while nxt < len(requests) and nxt - done < concurrency:
-            dispatcher.submit(nxt, requests[nxt])
+            dispatcher.submit(nxt, requests[nxt], closed_form_tried)
             nxt += 1
         for _, res in dispatcher.poll(timeout=0.5):
             done += 1
@@ -80,10 +82,10 @@ def replay(dispatcher, requests: list[TransitionRequest], concurrency: int) -> t
 
 
 def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1, hub: Bus | None = None,
-          regime: str = "default") -> dict:
+          regime: str = "default", closed_form_tried: bool = False) -> dict:
     """Start m workers (in `regime`), replay `requests` `repeat` times, keep the fastest replay (others may load
     the CPU). hub: the router's session (listening on `endpoint`) to dispatch from; None: a client session of its
-    own."""
+    own. closed_form_tried: send the requests marked so (`FeasibilityRequest.closed_form_tried`)."""
     from actors.dispatcher import Dispatcher
 
     run = f"bench{m}_{os.getpid()}_{time.monotonic_ns()}"
@@ -92,11 +94,11 @@ def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1, hu
         with (open_session(endpoint) if hub is None else nullcontext(hub)) as bus, Dispatcher(bus, run) as d:
             if not d.wait_for_workers(m, timeout=60):
                 raise RuntimeError(f"only {d.live_workers()} of {m} workers came up")
-            replay(d, requests[: 8 * m], concurrency)  # warm-up: first solves, connections
+            replay(d, requests[: 8 * m], concurrency, closed_form_tried)  # warm-up: first solves, connections
             best = None
             for _ in range(repeat):
                 cpu0, wcpu0, busy0 = time.process_time(), [cpu_seconds(p.pid) for p in procs], machine_busy_seconds()
-                wall, reasons, stages = replay(d, requests, concurrency)
+                wall, reasons, stages = replay(d, requests, concurrency, closed_form_tried)
                 cpu = time.process_time() - cpu0  # this process: dispatcher + router + Zenoh threads
                 wcpu = [cpu_seconds(p.pid) - c for p, c in zip(procs, wcpu0)]
                 others = machine_busy_seconds() - busy0 - cpu - sum(wcpu)  # everything else on the machine
@@ -123,14 +125,15 @@ def _router_process(endpoint: str) -> subprocess.Popen:
     return p
 
 
-def serial_rate(requests, robot=None) -> float:
-    """In-process TFM rate on this core (no bus), for reference."""
+def serial_rate(requests, robot=None, closed_form_tried: bool = False) -> float:
+    """In-process TFM rate on this core (no bus), for reference: each request checked as a worker checks it."""
+    from feasibility_workers.certificate import PATH_PROFILES
     from feasibility_workers.tfm import TFM
 
     tfm = TFM(robot)
     t0 = time.perf_counter()
     for r in requests:
-        tfm.check(r)
+        tfm.check(r, profiles=PATH_PROFILES if closed_form_tried else None)
     return len(requests) / (time.perf_counter() - t0)
 
 
@@ -165,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for m in args.workers:
             own = None if args.router_process or args.via_router else hub
-            rows[m] = bench(endpoint, m, requests, args.concurrency, args.repeat, hub=own, regime=args.regime)
+            rows[m] = bench(endpoint, m, requests, args.concurrency, args.repeat, hub=own, regime=args.regime,
+                            closed_form_tried=args.source == "nlp")
             print(f"{m} worker(s): {rows[m]['req_s']:.1f} req/s  {rows[m]}", flush=True)
     finally:
         if args.router_process:
@@ -184,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
                "other_load_cores": {m: round(r["other_load_cores"], 2) for m, r in rows.items()},
                "load_avg_1min": round(os.getloadavg()[0], 2)}
     if args.serial:
-        summary["serial_req_s"] = round(serial_rate(requests[:200], robot), 1)
+        summary["serial_req_s"] = round(serial_rate(requests[:200], robot, args.source == "nlp"), 1)
     print(json.dumps(summary))
     return 0
 

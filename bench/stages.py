@@ -5,7 +5,8 @@
 Steps --envs pile MDPs with a fresh policy (the `bench.pipeline` initial policy: --set overrides, default
 policy.init_selector_loc=-1.2 policy.init_log_std=-1.6), as an actor does: every proposal first goes through the
 actor's stages (`TFM.pre_decide`: endpoint check, refutation, the closed-form certificate profiles); what they
-leave is decided by the workers' `TFM.check` in process and timed (process CPU time). Prints, per deciding
+leave is decided by the workers' `TFM.check` in process, as a worker decides a request an actor marked
+`closed_form_tried` (the path profiles, the hop bound, the NLP), and timed (process CPU time). Prints, per deciding
 stage (a certificate by its profile, the hop bound apart from the refutation, the NLP split by verdict), the
 share of env steps, the median CPU per request and the share of the pool's CPU; the last line is JSON with
 `pool_cpu_ms_per_step`, `pool_share` (steps that reach the pool) and `nlp_share` (steps the NLP decides). The
@@ -24,6 +25,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from feasibility_workers.certificate import PATH_PROFILES  # noqa: E402
 from feasibility_workers.hop import PREFIX as HOP_PREFIX  # noqa: E402
 
 
@@ -81,7 +83,7 @@ def main(argv=None) -> dict:
                 cpu.setdefault("actor: " + result.stage.value, []).append(0.0)
             else:
                 c0 = time.process_time()
-                result = tfm.check(prop.request)
+                result = tfm.check(prop.request, profiles=PATH_PROFILES)
                 cpu.setdefault(stage_of(tfm, prop.request, result), []).append(time.process_time() - c0)
             step = mdp.commit(state, prop, result)
             states[i] = mdp.reset(int(rng.integers(2**31))) if step.terminated or step.truncated else step.state

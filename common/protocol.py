@@ -42,10 +42,10 @@ __all__ = [
     "MESSAGE_TYPES",
 ]
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """Bumped whenever a message's fields or the values they may hold change; peers with another version are
 rejected, not misread. 3: `Weights.learner` (the learner's incarnation). 4: a reply's stage may be
-"refutation". (New message types, such as the planner's, leave the others as they were.)"""
+"refutation". 5: `FeasibilityRequest.closed_form_tried`. (New message types, such as the planner's, leave the others as they were.)"""
 
 ROOT = "hexapod"
 
@@ -278,10 +278,15 @@ class FeasibilityRequest:
     """`TransitionRequest.as_dict()`."""
     attempt: int = wire(_nonneg_int, default=0)
     """0 for the first dispatch, +1 for each retry."""
+    closed_form_tried: bool = wire(_bool, default=False)
+    """The sender's `TFM.pre_decide` (an actor's, certificate on) found no closed-form witness for this request, so
+    the worker starts at the path profiles. A hint that saves the worker's time only: a false one can cost the
+    sender a witness (a verdict left to the NLP), never a wrong "feasible"."""
 
     @classmethod
-    def of(cls, request_id, request: TransitionRequest, attempt: int = 0) -> "FeasibilityRequest":
-        return cls(request_id, request.as_dict(), attempt)
+    def of(cls, request_id, request: TransitionRequest, attempt: int = 0,
+           closed_form_tried: bool = False) -> "FeasibilityRequest":
+        return cls(request_id, request.as_dict(), attempt, bool(closed_form_tried))
 
     def transition_request(self) -> TransitionRequest:
         return TransitionRequest.from_dict(self.transition)

@@ -378,7 +378,7 @@ class Certifier:
                 hi.append(b)
             sol = self._path(np.vstack(blocks), s.pattern, g=s.cost, lba=np.concatenate(lo), uba=np.concatenate(hi),
                              lbx=lbx, ubx=ubx)
-            x = np.asarray(sol["x"]).ravel()
+            x = sol.x
             if not (self._path.succeeded() and np.all(np.isfinite(x)) and x[s.ti] >= 0.0):
                 return
             nodes = off0 + (s.sel @ x).T
@@ -458,7 +458,7 @@ class Certifier:
         cost[-1] = -1.0
         sol = self._forces_lp(lhs, pattern, g=cost, lba=-(u0 @ m.T).ravel(), uba=np.inf,
                               lbx=np.r_[np.full(3 * k, -10.0), -np.inf], ubx=np.r_[np.full(3 * k, 10.0), 1.0])
-        y = np.asarray(sol["x"]).ravel()
+        y = sol.x
         if not np.all(np.isfinite(y)):
             return None
         u = u0 + np.einsum("kab,kb->ka", null, y[:-1].reshape(k, 3))

@@ -248,7 +248,7 @@ class HopBound:
         cost = np.zeros(self.nx)
         cost[self._t] = 1.0
         try:
-            lam = np.asarray(self._solver(A, g=cost, lba=lba, uba=uba, lbx=lbx, ubx=ubx)["lam_a"]).ravel()
+            lam = self._solver(A, g=cost, lba=lba, uba=uba, lbx=lbx, ubx=ubx).lam_a
         except RuntimeError:  # CasADi raises on some inputs it finds ill-posed; the NLP decides those
             return -math.inf
         if not np.all(np.isfinite(lam)):

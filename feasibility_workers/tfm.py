@@ -485,17 +485,19 @@ class TFM:
             result.solve_time = time.perf_counter() - t0
         return result
 
-    def check(self, request: TransitionRequest, with_trajectory: bool = False, mu: float | None = None
-              ) -> FeasibilityResult:
+    def check(self, request: TransitionRequest, with_trajectory: bool = False, mu: float | None = None,
+              profiles: tuple[str, ...] | None = None) -> FeasibilityResult:
         """Decide one transition by the classification rule of the class docstring.
 
         `mu` overrides the friction coefficient for this call only (a parameter of the built NLP, no rebuild).
-        with_trajectory: attach {"t", "x" (N+1, 12), "f" (N, 3, 3) newtons} whenever the NLP ran.
+        with_trajectory: attach {"t", "x" (N+1, 12), "f" (N, 3, 3) newtons} whenever the NLP ran. profiles: the
+        certificate profiles to try (default all; a worker given a request its sender's `pre_decide` left open
+        tries only the path profiles: the closed-form ones are deterministic and found nothing there).
         """
         t0 = time.perf_counter()
         result = self._pre_check(request) or self._refute(request, mu)
         if result is None:
-            result = self._certify(request, mu, with_trajectory)
+            result = self._certify(request, mu, with_trajectory, profiles)
         if result is None:
             result = self._hop(request, mu)
         if result is None:

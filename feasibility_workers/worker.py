@@ -123,7 +123,13 @@ class Worker:
     def solve(self, msg: P.FeasibilityRequest) -> tuple[bool, bytes]:
         """(True, FeasibilityReply bytes), or (False, ErrorReply bytes "internal") if the TFM raised."""
         try:
-            result = self.tfm.check(msg.transition_request())
+            request = msg.transition_request()
+            if msg.closed_form_tried:  # the sender's pre_decide found no closed-form witness: skip those profiles
+                from feasibility_workers.certificate import PATH_PROFILES
+
+                result = self.tfm.check(request, profiles=PATH_PROFILES)
+            else:
+                result = self.tfm.check(request)
             return True, P.encode(P.FeasibilityReply.of(msg.request_id, result, self.wid))
         except Exception as e:  # a TFM bug must not kill the worker; the dispatcher retries elsewhere
             traceback.print_exc(file=sys.stderr)

@@ -196,6 +196,6 @@ def test_a_matrix_outside_its_named_pattern_is_refused():
     a = np.array([[1.0, 2.0], [0.0, 1.0]])
     kwargs = dict(g=np.array([1.0, 1.0]), lba=np.array([1.0, 0.5]), uba=np.array([10.0, 10.0]),
                   lbx=np.zeros(2), ubx=np.full(2, 10.0))
-    assert float(lp(a, a != 0, **kwargs)["cost"]) == pytest.approx(float(lp(a, **kwargs)["cost"]))
+    assert lp(a, a != 0, **kwargs).cost == pytest.approx(lp(a, **kwargs).cost)
     with pytest.raises(ValueError, match="outside the pattern"):
         lp(a, np.eye(2, dtype=bool), **kwargs)

@@ -137,6 +137,7 @@ def _messages():
     T, F = 5, 2
     return [
         P.FeasibilityRequest.of(7, _transition(1), attempt=2),
+        P.FeasibilityRequest.of(8, _transition(1), closed_form_tried=True),
         P.FeasibilityRequest.of("env3/step9", _transition(0)),
         P.FeasibilityReply.of(7, FeasibilityResult(True, Reason.OK, 0.017, 11, "Solve_Succeeded", Stage.NLP), "w0"),
         P.FeasibilityReply.of(8, FeasibilityResult(True, Reason.OK, 3e-4, 0, "certificate", Stage.CERTIFICATE, 0.02),
@@ -194,7 +195,7 @@ def _raw(d: dict) -> bytes:
 
 
 def _req_dict(**change):
-    d = {"type": "feas_req", "v": P.SCHEMA_VERSION, "request_id": 1, "attempt": 0,
+    d = {"type": "feas_req", "v": P.SCHEMA_VERSION, "request_id": 1, "attempt": 0, "closed_form_tried": False,
          "transition": P.FeasibilityRequest.of(1, _transition()).transition}
     d.update(change)
     return d

@@ -12,6 +12,7 @@ from bench.requests import nlp_requests
 from common.config import TFMConfig, regime_robot
 from common.transition import Stage
 from feasibility_workers.hop import REFUTE_MIN, HopBound, excursion, support_height
+from feasibility_workers.lp import LPSolution
 from feasibility_workers.tfm import TFM, stance_boxes
 
 DYNAMIC = regime_robot("dynamic")
@@ -93,10 +94,11 @@ def test_wrong_multipliers_cannot_refute(fast, left_to_nlp):
     real = sum(hop.refute(r, mu) is not None for r in left_to_nlp[:20])
     rng = np.random.default_rng(1)
     n_rows = hop._matrix(float(left_to_nlp[0].duration), mu).shape[0]
-    hop._solver = lambda a, **kw: {"lam_a": rng.normal(scale=rng.choice([1e-3, 1.0, 1e3]), size=n_rows)}
+    hop._solver = lambda a, **kw: LPSolution(np.zeros(hop.nx), 0.0, rng.normal(scale=rng.choice([1e-3, 1.0, 1e3]),
+                                                                                size=n_rows), np.zeros(hop.nx))
     assert real >= 3
     assert all(hop.refute(r, mu) is None for r in left_to_nlp[:20] for _ in range(5))
-    hop._solver = lambda a, **kw: {"lam_a": np.zeros(n_rows)}
+    hop._solver = lambda a, **kw: LPSolution(np.zeros(hop.nx), 0.0, np.zeros(n_rows), np.zeros(hop.nx))
     assert hop.refute(left_to_nlp[0], mu) is None
     assert REFUTE_MIN > 0
 
@@ -116,8 +118,8 @@ def test_the_sparse_lp_solves_the_dense_problem():
         args = dict(g=rng.normal(size=12), lba=-rng.random(30), uba=rng.random(30), lbx=-np.ones(12), ubx=np.ones(12))
         ours, theirs = lp(a, **args), dense(a=a, **args)
         assert lp.succeeded()
-        assert abs(float(ours["cost"]) - float(theirs["cost"])) < 1e-8
-        x = np.asarray(ours["x"]).ravel()
+        assert abs(ours.cost - float(theirs["cost"])) < 1e-8
+        x = ours.x
         assert np.all(a @ x >= args["lba"] - 1e-7) and np.all(a @ x <= args["uba"] + 1e-7)
 
 

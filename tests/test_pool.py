@@ -108,6 +108,7 @@ def test_malformed_request_gets_error_reply_and_worker_keeps_serving(bus, run_na
         "wrong version": packb({"type": "feas_req", "v": 999, "request_id": 1, "attempt": 0, "transition": good}),
         "wrong type": P.encode(P.Status("actor", "a0", 0.0, "ready")),
         "bad shape": packb({"type": "feas_req", "v": P.SCHEMA_VERSION, "request_id": 7, "attempt": 0,
+                            "closed_form_tried": False,
                             "transition": {**good, "stance_feet": good["stance_feet"][:2]}}),
         "empty": b"",
     }
@@ -347,6 +348,28 @@ def test_bus_closes_callback_entities_so_the_interpreter_exits(zenoh_hub, tmp_pa
     out = subprocess.run([sys.executable, str(script)], cwd=ROOT, capture_output=True, text=True, timeout=30,
                          env={"PYTHONPATH": ROOT, "PATH": "/usr/bin:/bin"})
     assert out.returncode == 0 and "closed" in out.stdout, out.stderr
+
+
+def test_a_request_marked_closed_form_tried_starts_at_the_path_profiles(zenoh_hub, run_name, tfm, requests,
+                                                                        expected):
+    """Actors mark what their `pre_decide` left open (`FeasibilityRequest.closed_form_tried`), so the worker does
+    not try the closed-form profiles again. The same requests sent unmarked and marked: every verdict is the
+    in-process TFM's; unmarked, the closed-form sine profile certifies them, marked a path LP does (a false mark
+    costs the worker time, never a verdict)."""
+    ids = [i for i, e in enumerate(expected) if e.feasible][:6]
+    assert len(ids) == 6 and all("(sine" in expected[i].message for i in ids)
+    with open_session(zenoh_hub) as wbus, open_session(zenoh_hub) as dbus:
+        with Worker(wbus, run_name, "w0", tfm=tfm), Dispatcher(dbus, run_name) as d:
+            assert d.wait_for_workers(1, timeout=10)
+            for i in ids:
+                d.submit(f"plain{i}", requests[i])
+                d.submit(f"marked{i}", requests[i], closed_form_tried=True)
+            results = dict(d.wait_all(timeout=60))
+    assert len(results) == 2 * len(ids)
+    for i in ids:
+        plain, marked = results[f"plain{i}"], results[f"marked{i}"]
+        assert plain.feasible and marked.feasible
+        assert "(sine" in plain.message and "(path" in marked.message, (plain.message, marked.message)
 
 
 def test_recorded_requests_are_what_actors_send(tfm):
