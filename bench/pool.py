@@ -18,8 +18,10 @@ The load generator is the router: its `Dispatcher` runs on the router's own sess
 link each way (generator → worker), as cheap as Zenoh gets. `--via-router` instead gives the generator a client
 session of its own, so every request takes two links each way through the router, like an actor's in
 `deploy.local`; the difference is the router hop's CPU. The bench process needs CPU either way: on a 2-core
-machine two workers plus the bench share the cores (`bench_cpu_ms_per_req`). Other programs loading the
-machine show up in `other_load_cores`; `--repeat R` keeps the fastest of R replays per pool size.
+machine two workers plus the bench share the cores (`bench_cpu_ms_per_req`). `--batch B` sends up to B waiting
+requests per get (`BusConfig.dispatch_batch`; training sends one), which cuts the generator's per-request CPU.
+Other programs loading the machine show up in `other_load_cores`; `--repeat R` keeps the fastest of R replays
+per pool size.
 """
 
 from __future__ import annotations
@@ -82,16 +84,18 @@ def replay(dispatcher, requests: list[TransitionRequest], concurrency: int, clos
 
 
 def bench(endpoint: str, m: int, requests, concurrency: int, repeat: int = 1, hub: Bus | None = None,
-          regime: str = "default", closed_form_tried: bool = False) -> dict:
+          regime: str = "default", closed_form_tried: bool = False, batch: int = 1) -> dict:
     """Start m workers (in `regime`), replay `requests` `repeat` times, keep the fastest replay (others may load
     the CPU). hub: the router's session (listening on `endpoint`) to dispatch from; None: a client session of its
-    own. closed_form_tried: send the requests marked so (`FeasibilityRequest.closed_form_tried`)."""
+    own. closed_form_tried: send the requests marked so (`FeasibilityRequest.closed_form_tried`). batch: most
+    requests per get (`BusConfig.dispatch_batch`)."""
     from actors.dispatcher import Dispatcher
 
     run = f"bench{m}_{os.getpid()}_{time.monotonic_ns()}"
     procs = [spawn_worker(endpoint, run, f"w{i}", regime=regime) for i in range(m)]
     try:
-        with (open_session(endpoint) if hub is None else nullcontext(hub)) as bus, Dispatcher(bus, run) as d:
+        with (open_session(endpoint) if hub is None else nullcontext(hub)) as bus, \
+                Dispatcher(bus, run, batch=batch) as d:
             if not d.wait_for_workers(m, timeout=60):
                 raise RuntimeError(f"only {d.live_workers()} of {m} workers came up")
             replay(d, requests[: 8 * m], concurrency, closed_form_tried)  # warm-up: first solves, connections
@@ -150,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the request set")
     ap.add_argument("--repeat", type=int, default=1, help="replays per pool size; the fastest is reported")
     ap.add_argument("--serial", action="store_true", help="also measure the in-process TFM rate")
+    ap.add_argument("--batch", type=int, default=1,
+                    help="most requests per get (BusConfig.dispatch_batch; 1, training's setting, by default)")
     ap.add_argument("--regime", default="default", choices=sorted(REGIMES),
                     help="the robot's regime (common.config.REGIMES) of the workers and of the recorded requests")
     ap.add_argument("--via-router", action="store_true",
@@ -169,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         for m in args.workers:
             own = None if args.router_process or args.via_router else hub
             rows[m] = bench(endpoint, m, requests, args.concurrency, args.repeat, hub=own, regime=args.regime,
-                            closed_form_tried=args.source == "nlp")
+                            closed_form_tried=args.source == "nlp", batch=args.batch)
             print(f"{m} worker(s): {rows[m]['req_s']:.1f} req/s  {rows[m]}", flush=True)
     finally:
         if args.router_process:
@@ -182,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
                "requests": args.requests, "concurrency": args.concurrency,
                "reasons": rows[max(rows)]["reasons"], "stages": rows[max(rows)]["stages"],
                "via_router": bool(args.via_router or args.router_process),
-               "requests_source": args.source, "regime": args.regime,
+               "requests_source": args.source, "regime": args.regime, "batch": args.batch,
                "bench_cpu_ms_per_req": {m: round(r["bench_cpu_ms_per_req"], 3) for m, r in rows.items()},
                "worker_cpu_ms_per_req": {m: round(r["worker_cpu_ms_per_req"], 3) for m, r in rows.items()},
                "other_load_cores": {m: round(r["other_load_cores"], 2) for m, r in rows.items()},

@@ -104,8 +104,9 @@ def test_wrong_multipliers_cannot_refute(fast, left_to_nlp):
 
 
 def test_the_sparse_lp_solves_the_dense_problem():
-    """`SparseLP` hands HiGHS only the nonzeros, in CasADi's column-major order: on a random LP with structural
-    zeros (a new pattern each time) it finds the dense solver's optimum and a point that satisfies the rows."""
+    """`SparseLP` hands HiGHS only the nonzeros, in CasADi's column-major order: on random LPs with structural
+    zeros it finds the dense solver's optimum and multipliers and a point that satisfies the rows, and a result
+    stays the caller's when the same solver (its buffers) solves the next LP."""
     import casadi as ca
 
     from feasibility_workers.lp import SparseLP
@@ -113,13 +114,19 @@ def test_the_sparse_lp_solves_the_dense_problem():
     rng = np.random.default_rng(2)
     lp = SparseLP("test")
     dense = ca.conic("dense", "highs", {"a": ca.Sparsity.dense(30, 12)}, {"highs": {"output_flag": False}})
-    for trial in range(4):
-        a = rng.normal(size=(30, 12)) * (rng.random((30, 12)) < 0.3)
+    solved = []
+    for trial in range(8):  # a new pattern every other trial: pairs share a solver
+        if trial % 2 == 0:
+            mask = rng.random((30, 12)) < 0.3
+        a = rng.normal(size=(30, 12)) * mask
         args = dict(g=rng.normal(size=12), lba=-rng.random(30), uba=rng.random(30), lbx=-np.ones(12), ubx=np.ones(12))
         ours, theirs = lp(a, **args), dense(a=a, **args)
         assert lp.succeeded()
         assert abs(ours.cost - float(theirs["cost"])) < 1e-8
-        x = ours.x
+        assert np.allclose(ours.lam_a, np.asarray(theirs["lam_a"]).ravel(), atol=1e-8)
+        solved.append((a, args, ours, ours.x.copy()))
+    for a, args, ours, x in solved:  # each result is the caller's: later solves (the same buffers) leave it alone
+        assert np.array_equal(ours.x, x)
         assert np.all(a @ x >= args["lba"] - 1e-7) and np.all(a @ x <= args["uba"] + 1e-7)
 
 
