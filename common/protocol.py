@@ -45,7 +45,8 @@ __all__ = [
 SCHEMA_VERSION = 5
 """Bumped whenever a message's fields or the values they may hold change; peers with another version are
 rejected, not misread. 3: `Weights.learner` (the learner's incarnation). 4: a reply's stage may be
-"refutation". 5: `FeasibilityRequest.closed_form_tried`. (New message types, such as the planner's, leave the others as they were.)"""
+"refutation". 5: `FeasibilityRequest.closed_form_tried`. (New message types, such as the planner's, leave the
+others as they were.)"""
 
 ROOT = "hexapod"
 
