@@ -324,8 +324,9 @@ class Certifier:
         variables are the nodes 2..N−1 (node 1 is the start, at rest) of the CoM r and attitude θ, and t. The net
         force follows from the Euler rows, U_k = (r_{k+2} − 2 r_{k+1} + r_k) / (g dt²) + e_z (r_{N+1} = r_N: the
         target is at rest); it maximises t ≤ μ U_z,k − |U_x,k|, μ U_z,k − |U_y,k| (the friction pyramid of the
-        net force: necessary for the feet's; "torque" has the feet's own, which imply it for t ≥ 0), keeps U_z,k ≥ PATH_SUPPORT, limits the attitude's second
-        differences to PATH_TURN · U_z,k dt² (the feet can only turn a supported body) and keeps the stance boxes,
+        net force: necessary for the feet's; "torque" has the feet's own, which imply it for t ≥ 0), keeps
+        U_z,k ≥ PATH_SUPPORT, limits the attitude's second differences to PATH_TURN · U_z,k dt² (the feet can only
+        turn a supported body) and keeps the stance boxes,
         linearised about the previous iterate, PATH_BOX_MARGIN inside; up to PATH_ITERATIONS re-linearisations
         (the caller stops at the first iterate that gives a witness). The witness test then checks every row
         exactly (the feet's forces by the null-space LP), so the linearisation can cost a witness, never a

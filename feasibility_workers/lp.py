@@ -35,7 +35,6 @@ class LPSolution:
     cost: float
     lam_a: np.ndarray
     """Multipliers of the rows (CasADi's sign convention)."""
-    lam_x: np.ndarray
 
 
 class _Solver:
@@ -57,7 +56,7 @@ class _Solver:
         for i, r in enumerate(self.res):
             self.buffer.set_res(i, memoryview(r))
         self.slot = {name: f.index_in(name) for name in ("g", "a", "lba", "uba", "lbx", "ubx")}
-        self.out = {name: f.index_out(name) for name in ("x", "cost", "lam_a", "lam_x")}
+        self.out = {name: f.index_out(name) for name in ("x", "cost", "lam_a")}
 
 
 class SparseLP:
@@ -69,7 +68,7 @@ class SparseLP:
         self.last: _Solver | None = None  # the solver of the last call
 
     def __call__(self, a: np.ndarray, pattern: np.ndarray | None = None, *, g, lba, uba, lbx, ubx) -> LPSolution:
-        """The optimum (x, cost, lam_a, lam_x) for matrix `a`; g, lba, uba, lbx, ubx: arrays or scalars (broadcast).
+        """The optimum (x, cost, lam_a) for matrix `a`; g, lba, uba, lbx, ubx: arrays or scalars (broadcast).
         `pattern` (bool, a's shape): the entries that may be nonzero, a's nonzeros if None; a nonzero outside it
         raises ValueError. Raises RuntimeError where CasADi finds the problem ill-posed (lba > uba, say)."""
         at = np.ascontiguousarray(a.T)
@@ -91,8 +90,7 @@ class SparseLP:
         self.last = solver
         solver.evaluate()
         res, out = solver.res, solver.out
-        return LPSolution(res[out["x"]].copy(), float(res[out["cost"]][0]), res[out["lam_a"]].copy(),
-                          res[out["lam_x"]].copy())
+        return LPSolution(res[out["x"]].copy(), float(res[out["cost"]][0]), res[out["lam_a"]].copy())
 
     def succeeded(self) -> bool:
         """Whether the last call's solver reported an optimum (its stats cost ~0.06 ms: asked only where needed)."""

@@ -94,11 +94,11 @@ def test_wrong_multipliers_cannot_refute(fast, left_to_nlp):
     real = sum(hop.refute(r, mu) is not None for r in left_to_nlp[:20])
     rng = np.random.default_rng(1)
     n_rows = hop._matrix(float(left_to_nlp[0].duration), mu).shape[0]
-    hop._solver = lambda a, **kw: LPSolution(np.zeros(hop.nx), 0.0, rng.normal(scale=rng.choice([1e-3, 1.0, 1e3]),
-                                                                                size=n_rows), np.zeros(hop.nx))
+    hop._solver = lambda a, **kw: LPSolution(np.zeros(hop.nx), 0.0,
+                                             rng.normal(scale=rng.choice([1e-3, 1.0, 1e3]), size=n_rows))
     assert real >= 3
     assert all(hop.refute(r, mu) is None for r in left_to_nlp[:20] for _ in range(5))
-    hop._solver = lambda a, **kw: LPSolution(np.zeros(hop.nx), 0.0, np.zeros(n_rows), np.zeros(hop.nx))
+    hop._solver = lambda a, **kw: LPSolution(np.zeros(hop.nx), 0.0, np.zeros(n_rows))
     assert hop.refute(left_to_nlp[0], mu) is None
     assert REFUTE_MIN > 0
 
