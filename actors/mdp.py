@@ -87,6 +87,7 @@ class Proposal:
     swing_piles: np.ndarray  # (3,) pile indices chosen for the swing legs (-1 when request is None)
     repaired: bool = False  # the reach search replaced the body move (EnvConfig.reach_projection, stall_escape)
     relanded: bool = False  # best_landing replaced the selectors' footholds (stall_escape, cramped_landing)
+    swing_blocked: bool = False  # request None: a swing leg has no clear path to any candidate (swing_path)
 
 
 @dataclass(frozen=True)
@@ -125,12 +126,13 @@ class PileMDP:
 
     def _friction_reach(self) -> float:
         """The friction bound of one step along x and y (m; feasibility_workers.refutation.friction_reach): no
-        move beyond it passes the TFM. ~0.55 m at the default robot (beyond the action scale), 9.6 mm in the
-        dynamic regime."""
+        move beyond it passes the TFM. ~0.35 m at the default robot (beyond the action scale), 6.1 mm in the
+        dynamic regime (with the inscribed pyramid and its margin, common.robot.pyramid_friction)."""
+        from common.robot import pyramid_friction
         from feasibility_workers.refutation import friction_reach
 
         r, t = self.cfg.robot, self.cfg.tfm
-        return friction_reach(r.step_duration, r.friction, t.n_intervals, r.gravity, t.check_tol)
+        return friction_reach(r.step_duration, pyramid_friction(r), t.n_intervals, r.gravity, t.check_tol)
 
     def _repair_reach(self) -> float:
         """How far along x and y a move the MDP substitutes may go (EnvConfig.reach_within_friction): a fraction
@@ -275,12 +277,44 @@ class PileMDP:
             better = self.reach.best_landing(terrain, state, com, euler, options, intended[:2])
             if better is not None:
                 relanded, picks = not np.array_equal(better, picks), better
+        if self.cfg.swing_path:
+            picks = self._clear_picks(state, com, euler, cands, inside, picks)
+            if picks is None:
+                return Proposal(None, com, euler, np.full(3, -1), repaired is not None, relanded, swing_blocked=True)
         request = TransitionRequest(
             com0=state.com, euler0=state.euler, com1=com, euler1=euler,
             stance_feet=state.feet[state.stance_legs], swing_feet=terrain.piles[picks],
             stance_tripod=state.tripod, duration=self.cfg.robot.step_duration,
         )  # fmt: skip
         return Proposal(request, com, euler, picks, repaired is not None, relanded)
+
+    def _clear_picks(self, state: State, com, euler, cands, inside, picks) -> np.ndarray | None:
+        """EnvConfig.swing_path: `picks` with each swing leg whose pick has no clear swing path moved to the
+        nearest (in rank) of its other in-box candidates that has one; None if a leg has none."""
+        from common.plan import swing_clear
+
+        n = self.cfg.tfm.n_intervals
+        d = np.sin(np.pi * np.arange(n) / n)  # the certificate's sine profile (certificate.profiles): d_0 = 0
+        s = np.concatenate([[0.0], np.cumsum(d / d.sum())])
+        t = np.linspace(0.0, self.cfg.robot.step_duration, n + 1)
+        path_com = state.com + s[:, None] * (com - state.com)
+        path_euler = state.euler + s[:, None] * (euler - state.euler)
+        piles, out = state.episode.terrain.piles, picks.copy()
+        for j, leg in enumerate(state.swing_legs):
+            options = cands[j][inside[j]] if inside[j].any() else cands[j]
+            at = np.flatnonzero(options == picks[j])
+            k = int(at[0]) if len(at) else 0
+            order = sorted(range(len(options)), key=lambda i: (abs(i - k), i))
+            if options[k] != picks[j]:  # a pick from elsewhere (best_landing): tried first
+                options, order = np.concatenate([[picks[j]], options]), [0] + [i + 1 for i in order]
+            for i in order:
+                if swing_clear(self.robot, int(leg), state.feet[leg], piles[options[i]], piles, t, path_com,
+                               path_euler):
+                    out[j] = options[i]
+                    break
+            else:
+                return None
+        return out
 
     def _candidates_ranked(self, terrain: Terrain, legs, com, euler):
         """The n_p candidates of each swing leg at a pose, whether each lies inside the leg's box there, and the
@@ -409,7 +443,9 @@ class PileMDP:
     def commit(self, state: State, proposal: Proposal, result: FeasibilityResult | None) -> StepResult:
         """Apply the verdict: feasible → s'_{t+1}, tripods swap; otherwise the state stays. Rewards eq. (4)–(5)."""
         c = self.cfg
-        if proposal.request is None:
+        if proposal.request is None and proposal.swing_blocked:
+            accepted, reason, penalty = False, Reason.SWING_PATH.value, c.reward_kinematic
+        elif proposal.request is None:
             accepted, reason, penalty = False, BOUNDARY, c.reward_boundary
         elif result is None:
             raise ValueError("a proposal with a request needs a feasibility result")

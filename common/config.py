@@ -45,8 +45,21 @@ class RobotConfig:
     """Principal inertia (kg m²) about the CoM, body axes. Not in the paper: a 3 kg plate of 0.24 x 0.21 x 0.06 m
     gives (0.012, 0.015, 0.025); the legs' mass at ~0.2 m from the centre adds about a fifth."""
     friction: float = 0.5
-    """Coulomb μ between a rubber foot and a wooden pile top. Not in the paper; 0.5 is a cautious value for that
-    pair (rubber on dry wood is 0.6–0.9), so plans keep a margin on real piles."""
+    """Coulomb μ between a rubber foot and a wooden pile top: the cone |f_t| ≤ μ f_n the simulated robot
+    (physics/) slides at. Not in the paper; 0.5 is a cautious value for that pair (rubber on dry wood is
+    0.6–0.9). The planner does not use μ itself but the pyramid inside the cone of (1 − friction_margin) μ
+    (`common.robot.pyramid_friction`)."""
+    friction_margin: float = 0.1
+    """Planning margin m on friction: every TFM stage and `check_plan` plan with μ_plan = (1 − m) μ, and with the
+    square pyramid |f_x|, |f_y| ≤ μ_plan / √2 f_z inscribed in the Coulomb cone of μ_plan (the paper's
+    linearised cone |f_x|, |f_y| ≤ μ f_z is the circumscribed one: at its corners |f_t| = √2 μ f_n, and the
+    dynamic-regime plans sat there and slid in MuJoCo). A provisional value: to be chosen on a validation seed by
+    MuJoCo PTR once policies trained under this model exist (docs/physics.md)."""
+    outer_pyramid: bool = False
+    """False: the pyramid above, inside the cone. True: the paper's |f_x|, |f_y| ≤ (1 − m) μ f_z around the cone, the model the dynamic-regime policies under checkpoints/dynamic were trained with (their
+    checkpoints keep it with m = 0, so they are evaluated in the model they learned: planned under the inscribed
+    one without retraining, their moves need hops, and on validation seed 2 their E1/600 plans transferred 0 of
+    30 against 21 of 30)."""
     gravity: float = 9.81
     step_duration: float = 0.5
     """Duration T of one tripod transition. Not in the paper. Small servo hexapods walk a tripod stride at about
@@ -164,7 +177,7 @@ class TFMConfig:
     """Run the refutation stage after the endpoint check (fast mode): a closed-form bound on how far the friction
     cones let the CoM move in one rest-to-rest step; a move beyond it is infeasible without a solve
     (feasibility_workers/refutation.py). It says "infeasible" only where no point can pass the NLP's rows, so
-    verdicts do not change; it never fires at the default robot (its bound there is ~0.55 m)."""
+    verdicts do not change; it never fires at the default robot (its bound there is ~0.35 m)."""
     hop_bound: bool = True
     """Run the hop bound before the NLP (fast mode, on the workers: after the certificate's path LPs): a small LP
     with a numpy-checked dual bound proving that no CoM path under the stance boxes' ceiling meets the friction
@@ -280,6 +293,14 @@ class EnvConfig:
     policies at Np 400). Validation seeds 2 (100 episodes) and 3 (150), the policies shipped before it, 0 → 0.5:
     E1/400 97 → 99 % and 95.3 → 97.3 %, E2/400 89 → 93 % and 82.7 → 84.7 %, E3/400 95 → 96 % and 98.7 → 98 %;
     E1/600, E2/500, E2/600, E3/500, E3/600 unchanged (seed 2). 0: only at stalls (stall_escape)."""
+    swing_path: bool = True
+    """Not in the paper. A swing foothold the lift rule cannot reach over the piles between (common.plan's
+    `swing_clear`: no path within the leg's joint ranges passes over them, along the sine body path of the step)
+    is not taken: the leg takes the nearest of its other in-box candidates (in rank, from the selector's pick)
+    that has a clear path, and if none has, the transition is refused with reason "swing_path" (reward_kinematic)
+    and the state stays. The TFM and the kinematic boxes look at a swing's two ends only; executed in MuJoCo,
+    38 of the 41 default-regime E2/E3 failures of the policies trained without it were such swings
+    (docs/physics.md). False: swings are not checked (exported plans report them as swing_ok false)."""
     n_local: int = 16
     """Piles around each swing leg's current box centre given to the policy's foothold head, ranked like the
     candidates (`candidate_metric`)."""
@@ -593,7 +614,7 @@ PAPER_MDP = ("env.candidate_metric=euclidean", "env.stance_projection=false", "e
              "env.reach_projection=false", "env.selector_mapping=all", "env.selector_ranking=reached",
              "env.count_stalls=false", "env.stall_escape=false", "env.reach_within_friction=false",
              "env.dynamics_backoff=0",
-             "env.cramped_landing=0")
+             "env.cramped_landing=0", "env.swing_path=false")
 """The MDP read literally (EnvConfig: every switch marked "not in the paper" off, eq. (3) over all n_p
 Euclidean-nearest piles)."""
 PRESETS: dict[str, dict] = {

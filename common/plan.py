@@ -48,12 +48,14 @@ The ground track is the segment p0→p1, or where the leg cannot lift over a pil
 by 4 s (1 − s) · bulge (s the path parameter; DETOURS: a bend of 20, 35 or 50 mm at mid-swing, left or right).
 z_apex = max(z0, z1, tops of the piles whose centre lies within `corridor` (0.025 m: a 7 mm foot passes a 12 mm
 pile's rim with 6 mm to spare) of the ground track) + clearance. The first of RISES × (straight, then the bends)
-× CLEARANCES (0.015, 0.010, 0.005 m) whose swing samples are all reachable by IK within the joint ranges less
-JOINT_MARGIN (3°) against the body pose at their time (com and Euler angles interpolated linearly between the
-nodes), and whose foot passes over every pile but its two ends with 2 mm to spare (`swing_deficit`), is used. If
-none is, swing_ok is false and the path used is, of those within the full joint ranges (clearance 0 included),
-the one that comes least deep into a pile: the foot cannot get from p0 to p1 over the piles between within the
-leg's workspace (the TFM and the MDP look at the two ends of a swing only).
+× CLEARANCES (0.015, 0.010, 0.005 m) whose swing samples are all reachable by IK against the body pose at their
+time (com and Euler angles interpolated linearly between the nodes), and whose foot passes over every pile but
+its two ends with 2 mm to spare (`swing_deficit`), is used: the first within the joint ranges less JOINT_MARGIN
+(3°), else the first within the full ranges (footholds near a joint limit leave no path within the inner ones).
+If none is, swing_ok is false and the path used is, of those within the full joint ranges (clearance 0
+included), the one that comes least deep into a pile: the foot cannot get from p0 to p1 over the piles between
+within the leg's workspace. The TFM looks at the two ends of a swing only; the MDP (EnvConfig.swing_path) takes
+no foothold without a clear path (`swing_clear`) along the step's sine body path.
 
 THE CHECK (`check_plan`) re-derives, at the nodes k = 0..N−1 (dt = t_{k+1} − t_k), the single-rigid-body model
 the TFM's NLP uses (explicit Euler; feasibility_workers/tfm.py): r_{k+1} = r_k + dt v_k;
@@ -61,7 +63,8 @@ m (v_{k+1} − v_k) = dt (Σ f − m g e_z); θ_{k+1} = θ_k + dt E⁻¹(θ_k) �
 [0, −sφ, cφ cθ]]; I (ω_{k+1} − ω_k) = dt (R_kᵀ Σ (p_i − r_k) × f_i − ω_k × I ω_k). Residuals are in the NLP's
 scaled units: the defects in the state's SI units (the velocity row divided by m, the rate row by I), force rows
 divided by m g; a TFM-accepted motion has them ≤ the TFM's check_tol (1e-5). Then f_z ≥ 0, the linearised
-friction pyramid max(|f_x|, |f_y|) ≤ μ f_z, the stance boxes (the box each stance leg keeps, `common_box`, at
+friction pyramid max(|f_x|, |f_y|) ≤ c f_z inscribed in the Coulomb cone of the planning μ (c = (1 − m) μ / √2,
+`common.robot.pyramid_friction`: the plan's forces lie in the cone of μ, with the margin m), the stance boxes (the box each stance leg keeps, `common_box`, at
 every node), the boundary (the motion starts at the previous pose and ends at this one, at rest), FK at every
 node and the swing samples on the lift rule.
 """
@@ -77,7 +80,7 @@ import os
 import numpy as np
 
 from common.config import RobotConfig, TerrainConfig
-from common.robot import Hexapod, euler_to_matrix, rotation_rows
+from common.robot import Hexapod, euler_to_matrix, pyramid_friction, rotation_rows
 
 SCHEMA = "hexapod-plan"
 SCHEMA_VERSION = 2
@@ -206,40 +209,124 @@ def plan_swing(robot: Hexapod, swing_legs, p0, p1, piles, t_nodes, com, euler,
     t_nodes = np.asarray(t_nodes, float)
     t = np.linspace(0.0, t_nodes[-1], samples * (len(t_nodes) - 1) + 1)
     com_s, euler_s = body_pose_at(t_nodes, com, euler, t)
-    inner = _inner_robot(robot.cfg)
     feet, apexes, used, bulges, rises, all_ok = [], [], [], [], [], True
     all_piles = None if piles is None else np.asarray(piles, float).reshape(-1, 3)
     for leg, a, b in zip(swing_legs, np.asarray(p0, float), np.asarray(p1, float)):
-        piles = piles_near(all_piles, a, b)
-        d = b[:2] - a[:2]
-        side = np.array([-d[1], d[0]]) / max(float(np.linalg.norm(d)), 1e-9)
-        best, fallback = None, None  # fallback: reachable at full range, least deep into a pile
-        for rise, bulge, clearance in [(r, o * side, c) for r in RISES for o in DETOURS for c in CLEARANCES + (0.0,)]:
-            apex = swing_apex(a, b, piles, clearance, bulge=bulge)
-            path = swing_point(a, b, apex, t / t_nodes[-1], bulge, rise)
-            if not leg_ik(robot, int(leg), path, com_s, euler_s)[1].all():
-                continue
-            deficit = swing_deficit(path, a, b, piles)
-            if clearance > 0 and deficit <= 0 and leg_ik(inner, int(leg), path, com_s, euler_s)[1].all():
-                best = (path, apex, clearance, bulge, rise)
-                break
-            if fallback is None or deficit < fallback[0]:
-                fallback = (deficit, (path, apex, clearance, bulge, rise))
-        ok = best is not None
-        if best is None:
-            apex = swing_apex(a, b, piles, 0.0)  # nothing reachable: the straight track, as low as the rule goes
-            best = fallback[1] if fallback is not None else (
-                swing_point(a, b, apex, t / t_nodes[-1], (0.0, 0.0), RISES[-1]), apex, 0.0, np.zeros(2), RISES[-1])
+        tries = _tries(robot, int(leg), a, b, all_piles, t / t_nodes[-1], com_s, euler_s)
+        k, ok = tries.chosen()
+        if k is None:  # nothing reachable: the straight track, as low as the rule goes
+            apex = swing_apex(a, b, tries.piles, 0.0)
+            best = (swing_point(a, b, apex, t / t_nodes[-1], (0.0, 0.0), RISES[-1]), apex, 0.0, np.zeros(2),
+                    RISES[-1])
+        else:
+            best = (tries.paths[k], tries.apex[k], tries.clearance[k], tries.bulge[k], tries.rise[k])
         path, apex, clearance, bulge, rise = best
         all_ok &= ok
         feet.append(path)
-        apexes.append(apex)
-        used.append(clearance)
-        bulges.append(bulge)
-        rises.append(rise)
+        apexes.append(float(apex))
+        used.append(float(clearance))
+        bulges.append(np.asarray(bulge, float))
+        rises.append(tuple(rise))
     return {"swing_t": t, "swing_feet": np.stack(feet, axis=1), "swing_apex_z": np.array(apexes),
             "swing_clearance": np.array(used), "swing_bulge": np.array(bulges), "swing_rise": np.array(rises),
             "swing_ok": all_ok}
+
+
+class SwingTries:
+    """Every path the lift rule tries for one swing leg (RISES × DETOURS × (CLEARANCES, then 0), in that order),
+    evaluated at once: `paths` (K, M, 3), their `apex`, `clearance`, `bulge`, `rise`, whether IK reaches every
+    sample within the full joint ranges (`reachable`) and within the ranges less JOINT_MARGIN (`inner`), and
+    how deep each comes into a pile (`deficit`, ≤ 0 clear). tau (M,): the samples' normalised times; com, euler
+    (M, 3): the body pose at each."""
+
+    GRID = tuple((r, o, c) for r in RISES for o in DETOURS for c in CLEARANCES + (0.0,))
+
+    def __init__(self, robot: Hexapod, leg: int, p0, p1, piles, tau, com, euler, count: int | None = None):
+        """count: evaluate only the first `count` tries (the first is clear for most swings: one try then costs
+        a tenth of all)."""
+        a, b = np.asarray(p0, float), np.asarray(p1, float)
+        self.piles = piles_near(piles, a, b)
+        d = b[:2] - a[:2]
+        side = np.array([-d[1], d[0]]) / max(float(np.linalg.norm(d)), 1e-9)
+        grid = self.GRID[:count]
+        self.rise = [g[0] for g in grid]
+        self.bulge = np.array([g[1] * side for g in grid])
+        self.clearance = np.array([g[2] for g in grid])
+        base = {o: swing_apex(a, b, self.piles, 0.0, bulge=o * side) for o in {g[1] for g in grid}}
+        self.apex = np.array([base[o] + c for _, o, c in grid])
+        self.paths = _swing_points(a, b, self.apex, np.asarray(tau, float), self.bulge, np.array(self.rise))
+        k, m = self.paths.shape[:2]
+        flat = self.paths.reshape(-1, 3)
+        com_k, euler_k = np.tile(com, (k, 1)), np.tile(euler, (k, 1))
+        self.reachable = leg_ik(robot, leg, flat, com_k, euler_k)[1].reshape(k, m).all(axis=1)
+        self.inner = np.zeros(k, bool)
+        if self.reachable.any():
+            rows = np.repeat(self.reachable, m)
+            inner = leg_ik(_inner_robot(robot.cfg), leg, flat[rows], com_k[rows], euler_k[rows])[1]
+            self.inner[self.reachable] = inner.reshape(-1, m).all(axis=1)
+        self.deficit = np.full(k, np.inf)
+        if self.reachable.any():
+            self.deficit[self.reachable] = _deficits(self.paths[self.reachable], a, b, self.piles)
+
+    def clear(self) -> np.ndarray:
+        """(K,) the clear tries: within the joint ranges at every sample, over every pile, with a clearance."""
+        return self.reachable & (self.deficit <= 0) & (self.clearance > 0)
+
+    def chosen(self) -> tuple[int | None, bool]:
+        """(index of the path the lift rule uses, whether it is clear): the first clear try within the inner
+        ranges, else the first clear try, else the reachable one least deep into a pile (the first of equals),
+        else (None, False)."""
+        clear = self.clear()
+        for ok in (clear & self.inner, clear):
+            if ok.any():
+                return int(np.flatnonzero(ok)[0]), True
+        if not self.reachable.any():
+            return None, False
+        return int(np.argmin(np.where(self.reachable, self.deficit, np.inf))), False
+
+
+def _swing_points(p0, p1, z_apex, tau, bulge, rise) -> np.ndarray:
+    """`swing_point` for K paths at once: apexes (K,), bulges (K, 2), rises (K, 2) at the same τ (M,) → (K, M, 3),
+    the same arithmetic."""
+    tau = np.clip(tau, 0.0, 1.0)[None]
+    up, down = rise[:, :1], rise[:, 1:]
+    lift = _smoothstep(np.clip(tau / up, 0.0, 1.0))
+    s = _minimum_jerk(np.clip((tau - MOVE_START) / (MOVE_END - MOVE_START), 0.0, 1.0))[0]
+    xy = p0[:2] + s[None, :, None] * (p1[:2] - p0[:2]) + (4.0 * s * (1.0 - s))[None, :, None] * bulge[:, None, :]
+    apex = z_apex[:, None]
+    lower = _smoothstep(np.clip((tau - down) / (1.0 - down), 0.0, 1.0))
+    z = np.where(tau <= down, p0[2] + (apex - p0[2]) * lift, apex + (p1[2] - apex) * lower)
+    return np.concatenate([xy, z[..., None]], axis=-1)
+
+
+def _deficits(paths, p0, p1, piles, reach: float = CONTACT, margin: float = 0.002) -> np.ndarray:
+    """`swing_deficit` of K paths (K, M, 3) at once → (K,)."""
+    piles = np.asarray(p0 if piles is None else piles, float).reshape(-1, 3)
+    lo, hi = paths[..., :2].min(axis=(0, 1)) - reach, paths[..., :2].max(axis=(0, 1)) + reach
+    near = piles[np.all((piles[:, :2] >= lo) & (piles[:, :2] <= hi), axis=1)]
+    if not len(near):
+        return np.full(len(paths), -np.inf)
+    dist = np.linalg.norm(paths[:, :, None, :2] - near[None, None, :, :2], axis=-1)  # (K, M, n)
+    end = (np.linalg.norm(near[:, :2] - p0[:2], axis=1) < 1e-3) | (np.linalg.norm(near[:, :2] - p1[:2], axis=1) < 1e-3)
+    need = np.where(end[None, None] & (dist < PILE_RADIUS), -1e-9, margin)
+    short = near[None, None, :, 2] + need - paths[:, :, None, 2]
+    return np.max(short, where=dist < reach, initial=-np.inf, axis=(1, 2))
+
+
+def swing_clear(robot: Hexapod, leg: int, p0, p1, piles, t_nodes, com, euler, samples: int = SWING_SAMPLES) -> bool:
+    """Whether the lift rule has a clear path for leg `leg` (0-based) from p0 to p1 along a body motion (nodes
+    t_nodes, com, euler (N+1, 3)): what `plan_swing` reports as swing_ok for that leg."""
+    t_nodes = np.asarray(t_nodes, float)
+    t = np.linspace(0.0, t_nodes[-1], samples * (len(t_nodes) - 1) + 1)
+    com_s, euler_s = body_pose_at(t_nodes, com, euler, t)
+    piles = None if piles is None else np.asarray(piles, float).reshape(-1, 3)
+    return bool(_tries(robot, leg, p0, p1, piles, t / t_nodes[-1], com_s, euler_s).clear().any())
+
+
+def _tries(robot: Hexapod, leg: int, p0, p1, piles, tau, com, euler) -> SwingTries:
+    """The lift rule's tries for one leg: the first alone where it is clear (it is then the one used), else all."""
+    first = SwingTries(robot, leg, p0, p1, piles, tau, com, euler, count=1)
+    return first if (first.clear() & first.inner)[0] else SwingTries(robot, leg, p0, p1, piles, tau, com, euler)
 
 
 def piles_near(piles, p0, p1):
@@ -416,7 +503,7 @@ def step_rows(robot: Hexapod, prev: dict, step: dict) -> dict:
     fx, fy, fz = np.abs(f[..., 0]), np.abs(f[..., 1]), f[..., 2]
     loaded = fz > LOADED
     out["min_fz"] = float(fz.min())
-    out["friction_row"] = float(np.max(np.maximum(fx, fy) - c.friction * fz))
+    out["friction_row"] = float(np.max(np.maximum(fx, fy) - pyramid_friction(c) * fz))
     out["friction_ratio"] = float(np.max(np.maximum(fx, fy)[loaded] / fz[loaded], initial=0.0))
     out["coulomb_ratio"] = float(np.max(np.hypot(fx, fy)[loaded] / fz[loaded], initial=0.0))
     # stance boxes: the box each leg keeps (common_box at the two end poses), at every node
@@ -501,7 +588,7 @@ def check_plan(plan: dict, robot: Hexapod | None = None, tol: float = CHECK_TOL,
     """Check a plan independently of the TFM (module docstring). robot: the plan's own (`robot_from_plan`) unless
     given. Returns {"ok", "checked_steps", "unchecked_steps", "motionless_steps" (schema 1), "max_residual"
     (scaled units), "max_residual_row", "max_friction_ratio" (pyramid, max(|f_x|, |f_y|) / f_z over loaded feet),
-    "max_coulomb_ratio" (|f_xy| / f_z: the pyramid admits up to √2 μ), "min_normal_force_n", "max_box",
+    "max_coulomb_ratio" (|f_xy| / f_z: the pyramid admits up to (1 − m) μ), "min_normal_force_n", "max_box",
     "max_fk_error_m" (end poses and nodes; null if a step has an unreachable leg), "max_swing_path_error_m",
     "swing_failed_steps" (indices of the steps whose swing_ok is false: no path of the lift rule is both within
     the leg's reach and over the piles between; reported, not failed, as are their null swing angles),

@@ -24,6 +24,17 @@ TRIPODS = (np.array([0, 2, 4]), np.array([1, 3, 5]))
 """Leg indices (0-based) of the tripods: c = 0 → legs 1, 3, 5 in contact; c = 1 → legs 2, 4, 6 (§3.2)."""
 
 
+def pyramid_friction(cfg: RobotConfig) -> float:
+    """The friction coefficient of the planner's linearised cone: the half-width c of the square pyramid
+    |f_x| ≤ c f_z, |f_y| ≤ c f_z inscribed in the Coulomb cone of the planning μ, c = (1 − friction_margin) μ / √2
+    (RobotConfig.friction_margin). Every "feasible" a TFM stage or `check_plan` gives holds with forces inside
+    that cone; the stages' `mu` arguments are this coefficient. RobotConfig.outer_pyramid: the paper's
+    pyramid around the cone, c = (1 − m) μ (the model older checkpoints were trained with)."""
+    if not 0.0 <= cfg.friction_margin < 1.0:
+        raise ValueError(f"friction_margin must be in [0, 1), got {cfg.friction_margin!r}")
+    return (1.0 - cfg.friction_margin) * cfg.friction / (1.0 if cfg.outer_pyramid else math.sqrt(2.0))
+
+
 def rot_z(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

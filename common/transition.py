@@ -26,10 +26,13 @@ class Reason(str, enum.Enum):
     """The solver hit its CPU- or wall-time cap (or no worker answered); classified infeasible."""
     INVALID_INPUT = "invalid_input"
     """NaN, wrong shape or positions far outside the field; the solver was not called."""
+    SWING_PATH = "swing_path"
+    """A swing foot cannot get from its foothold to the chosen pile over the piles between within its leg's
+    workspace (the MDP's EnvConfig.swing_path; the TFM never sees such a transition)."""
 
     @property
     def kinematic(self) -> bool:
-        return self in (Reason.KINEMATIC_START, Reason.KINEMATIC_END, Reason.SWING_UNREACHABLE)
+        return self in (Reason.KINEMATIC_START, Reason.KINEMATIC_END, Reason.SWING_UNREACHABLE, Reason.SWING_PATH)
 
 
 class Stage(str, enum.Enum):

@@ -49,7 +49,7 @@ from actors.episode import StepRecord
 from actors.mdp import PileMDP, State
 from common.config import REGIMES, env_switches
 from common.plan import SCHEMA, SCHEMA_VERSION, build_motion, check_plan, load_plan
-from common.robot import TRIPODS, Hexapod
+from common.robot import TRIPODS, Hexapod, pyramid_friction
 
 
 def _nan_to_none(a: np.ndarray) -> list:
@@ -86,6 +86,8 @@ def robot_summary(robot: Hexapod) -> dict:
         "mass": c.mass,
         "step_duration": c.step_duration,
         "friction": c.friction,
+        "friction_margin": c.friction_margin,
+        "friction_pyramid": pyramid_friction(c),
         "inertia": list(c.inertia),
         "gravity": c.gravity,
         "config": dataclasses.asdict(c),
@@ -112,7 +114,7 @@ def step_motion(tfm, robot: Hexapod, record: StepRecord, piles: np.ndarray, kine
     req, before, after = record.proposal.request, record.state, record.step.state
     if kinematic:
         certifier = tfm.certifier or Certifier(tfm)
-        z = certifier.candidate(req, robot.cfg.friction, "sine")
+        z = certifier.candidate(req, tfm.mu, "sine")
         if not np.all(np.isfinite(z)):
             raise ValueError(f"MDP step {after.step}: collinear stance feet, no least-norm forces for the motion")
         xs, us = tfm.unpack(z, req)

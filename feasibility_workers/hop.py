@@ -55,7 +55,7 @@ FROM_REACH = 0.5
 (`feasibility_workers.refutation.friction_reach`); shorter ones need no hop (the certificate's triangle profile
 moves 0.55 of the bound with no vertical motion). Where to run, not a verdict: in the dynamic regime every
 request it refuted moved ≥ 0.67 of the bound (112 of 900 pool requests), and at the default robot (bound
-~0.55 m) it never runs."""
+~0.35 m) it never runs."""
 
 PREFIX = "box-limited hop"
 """How the stage's messages start: its rejections share Stage.REFUTATION with the friction bound's

@@ -23,8 +23,10 @@ CoM move beyond the bound along x or y is infeasible. The bound is what the disc
 two impulsive pushes in the first and last interval (the body in free fall between them); the NLP finds moves
 within ~1 % of it (bench.tfm --regime dynamic). It is larger than the continuous rest-to-rest bound μ g T² / 4.
 
-At the default robot (T = 0.5 s, μ = 0.5) the bound is ~0.55 m, far beyond any box: the stage never fires there.
-In the dynamic regime (T = 0.12 s, μ = 0.15) it is 9.5 mm, and it decides most of the NLP's rejections.
+μ here is the coefficient of the pyramid the NLP uses, `common.robot.pyramid_friction` (the pyramid inscribed in
+the Coulomb cone, with the planning margin). At the default robot (T = 0.5 s, μ = 0.5, pyramid 0.32) the bound
+is ~0.35 m, far beyond any box: the stage never fires there. In the dynamic regime (T = 0.12 s, μ = 0.15,
+pyramid 0.095) it is 6.2 mm, and it decides most of the NLP's rejections.
 """
 
 from __future__ import annotations

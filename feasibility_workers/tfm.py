@@ -37,7 +37,7 @@ import casadi as ca
 import numpy as np
 
 from common.config import RobotConfig, TerrainConfig, TFMConfig
-from common.robot import TRIPODS, Hexapod, rotation_rows
+from common.robot import TRIPODS, Hexapod, pyramid_friction, rotation_rows
 from common.transition import ARRAY_SHAPES, FeasibilityResult, Reason, Stage, TransitionRequest
 from feasibility_workers.refutation import refute
 
@@ -313,6 +313,8 @@ class TFM:
             raise ValueError(f"mode must be 'fast' or 'reference', got {mode!r}")
         t0 = time.perf_counter()
         self.robot = Hexapod(robot_cfg)
+        self.mu = pyramid_friction(self.robot.cfg)
+        """The friction pyramid's coefficient every stage uses unless a call passes its own `mu`."""
         self.cfg = tfm_cfg or TFMConfig()
         self.mode = mode
         self.field_bounds = tuple(field_bounds)
@@ -400,9 +402,9 @@ class TFM:
 
     # ----- parameters and guesses -------------------------------------------------------------------------
     def parameters(self, request: TransitionRequest, mu: float | None = None) -> np.ndarray:
-        """The NLP parameter vector p for a request (friction μ from the robot config unless given)."""
+        """The NLP parameter vector p for a request (the pyramid's coefficient `self.mu` unless given)."""
         legs = TRIPODS[int(request.stance_tripod)]
-        mu = self.robot.cfg.friction if mu is None else mu
+        mu = self.mu if mu is None else mu
         centers, halves = stance_boxes(self.robot, request)
         return np.concatenate([
             *_rest_states(request), np.asarray(request.stance_feet, float).ravel(), [request.duration, mu],
@@ -435,7 +437,7 @@ class TFM:
         at all nodes 0..N, so it would also catch an endpoint the pre-check wrongly passed.
         """
         robot = self.robot
-        mu = robot.cfg.friction if mu is None else mu
+        mu = self.mu if mu is None else mu
         dt = request.duration / self.cfg.n_intervals
         feet = np.asarray(request.stance_feet, float)
         legs = TRIPODS[int(request.stance_tripod)]
@@ -489,7 +491,7 @@ class TFM:
               profiles: tuple[str, ...] | None = None) -> FeasibilityResult:
         """Decide one transition by the classification rule of the class docstring.
 
-        `mu` overrides the friction coefficient for this call only (a parameter of the built NLP, no rebuild).
+        `mu` overrides the friction pyramid's coefficient (`self.mu`) for this call only (a parameter of the built NLP, no rebuild).
         with_trajectory: attach {"t", "x" (N+1, 12), "f" (N, 3, 3) newtons} whenever the NLP ran. profiles: the
         certificate profiles to try (default all; a worker given a request its sender's `pre_decide` left open
         tries only the path profiles: the closed-form ones are deterministic and found nothing there).
@@ -519,7 +521,7 @@ class TFM:
         if not (self.cfg.refutation and self.mode == "fast"):
             return None
         cfg = self.robot.cfg
-        why = refute(request, cfg.friction if mu is None else mu, self.cfg.n_intervals, cfg.gravity,
+        why = refute(request, self.mu if mu is None else mu, self.cfg.n_intervals, cfg.gravity,
                      self.cfg.check_tol)
         return None if why is None else FeasibilityResult(False, Reason.DYNAMICS, message=why,
                                                           stage=Stage.REFUTATION)
@@ -528,7 +530,7 @@ class TFM:
         """The hop bound's rejection (stage REFUTATION) of a request no witness was found for, or None."""
         if self.hop is None:
             return None
-        why = self.hop.refute(request, self.robot.cfg.friction if mu is None else mu)
+        why = self.hop.refute(request, self.mu if mu is None else mu)
         return None if why is None else FeasibilityResult(False, Reason.DYNAMICS, message=why,
                                                           stage=Stage.REFUTATION)
 
@@ -538,7 +540,7 @@ class TFM:
         pre-check: the witness covers the NLP rows only."""
         if self.certifier is None:
             return None
-        return self.certifier.witness(request, self.robot.cfg.friction if mu is None else mu, profiles)
+        return self.certifier.witness(request, self.mu if mu is None else mu, profiles)
 
     def _certify(self, request: TransitionRequest, mu: float | None, with_trajectory: bool,
                  profiles: tuple[str, ...] | None = None) -> FeasibilityResult | None:

@@ -90,8 +90,9 @@ def _row_of_piles(mdp):
 
 
 def test_foothold_selection_picks_kth_nearest():
-    """The literal eq. (3) (selector_mapping "all"): k picks the ⌊n_p (k+1)/2⌋-th nearest."""
-    mdp = PileMDP(EnvConfig(selector_mapping="all"))
+    """The literal eq. (3) (selector_mapping "all"): k picks the ⌊n_p (k+1)/2⌋-th nearest (swings unchecked: the
+    hand-made row's piles overlap, so no swing could land by the lift rule's clearance)."""
+    mdp = PileMDP(EnvConfig(selector_mapping="all", swing_path=False))
     leg, s = _row_of_piles(mdp)
     n_p = CFG.n_candidates
     for k in (-1.0, -0.61, -0.2, 0.0, 0.39, 0.999, 1.0):
@@ -103,9 +104,11 @@ def test_foothold_selection_picks_kth_nearest():
         assert p.swing_piles[0] == expected[rank], (k, rank)
 
 
-def test_reachable_mapping_never_picks_a_pile_outside_the_box(mdp):
+def test_reachable_mapping_never_picks_a_pile_outside_the_box():
     """selector_mapping "reachable" (the default): k ranges over the candidates inside the box, here the foot pile
-    and the 10 and 20 mm ones, so every k gives a foothold the endpoint check accepts."""
+    and the 10 and 20 mm ones, so every k gives a foothold the endpoint check accepts (swings unchecked, as
+    above)."""
+    mdp = PileMDP(EnvConfig(swing_path=False))
     leg, s = _row_of_piles(mdp)
     for k, rank in ((-1.0, 0), (-0.4, 0), (-0.3, 1), (0.3, 1), (0.34, 2), (1.0, 2)):
         a = np.zeros(8)

@@ -55,8 +55,9 @@ def checkpoint():
 @pytest.fixture(scope="module")
 def walk():
     """(cfg, D, n, rows): the straight walk with an always-accept checker reaches the target area after
-    n = ceil((D - radius) / step) steps, D the start–target distance (full steps: no stance or reach projection)."""
-    cfg = EnvConfig(kind="E1", n_piles=400, stance_projection=False, reach_projection=False)
+    n = ceil((D - radius) / step) steps, D the start–target distance (full steps: no stance or reach projection,
+    swings unchecked: some of these blind full steps have no clear swing path)."""
+    cfg = EnvConfig(kind="E1", n_piles=400, stance_projection=False, reach_projection=False, swing_path=False)
     mdp = PileMDP(cfg)
     state = mdp.reset(ev.episode_seed(0, 0))
     d, step = state.episode.start_target_dist, cfg.max_dcom_xy
@@ -346,11 +347,14 @@ def test_warmstart_switches_the_mdp_a_run_resumes_under(tmp_path):
     run = tmp_path / "run"
     assert warmstart.main(["--from", src, "--to", str(run), "--set", "env.robot.box_count=5"]) == 0
     before, after = ckpt.load(src), ckpt.load(str(run / "checkpoint.pt"))
-    assert checkpoint_env(before) == {"robot.box_count": 3} and checkpoint_env(after) == {"robot.box_count": 5}
+    model = {"robot.outer_pyramid": True, "robot.friction_margin": 0.0, "swing_path": False}  # the model it learned
+    assert checkpoint_env(before) == {"robot.box_count": 3, **model}
+    assert checkpoint_env(after) == {"robot.box_count": 5, **model}
     assert all(torch.equal(before["actor"][k], v) for k, v in after["actor"].items())
-    assert ev.mdp_switches(str(run / "checkpoint.pt")) == {"robot.box_count": 5}
+    assert ev.mdp_switches(str(run / "checkpoint.pt")) == {"robot.box_count": 5, **model}
+    pinned = tuple(f"env.{k}={v}" for k, v in model.items())
     for boxes, ok in ((5, True), (3, False)):
-        rc = RunConfig(train=TrainConfig(), overrides=(f"env.robot.box_count={boxes}",))
+        rc = RunConfig(train=TrainConfig(), overrides=(f"env.robot.box_count={boxes}",) + pinned)
         assert (resume_conflict(rc, str(run / "checkpoint.pt")) is None) == ok
     with pytest.raises(SystemExit):
         warmstart.main(["--from", src, "--to", str(tmp_path / "bad"), "--set", "env.robot.no_such=1"])

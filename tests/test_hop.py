@@ -10,6 +10,7 @@ from conftest import UNCAPPED
 
 from bench.requests import nlp_requests
 from common.config import TFMConfig, regime_robot
+from common.robot import pyramid_friction
 from common.transition import Stage
 from feasibility_workers.hop import REFUTE_MIN, HopBound, excursion, support_height
 from feasibility_workers.lp import LPSolution
@@ -42,7 +43,7 @@ def test_it_refutes_only_what_the_reference_rejects_and_most_of_it(fast, left_to
     the bound refutes at least 60 % of the reference's rejections (27 of 39 here); `check` then answers them at
     stage REFUTATION without a solve."""
     reference = TFM(DYNAMIC, mode="reference")
-    mu = DYNAMIC.friction
+    mu = pyramid_friction(DYNAMIC)
     refuted = rejected = 0
     for req in left_to_nlp:
         why = fast.hop.refute(req, mu)
@@ -67,7 +68,7 @@ def test_the_ceiling_bounds_every_attitude_and_is_nearly_reached(fast, left_to_n
         lo, hi = z_rows(fast, req)
         r0, r1 = np.asarray(req.com0), np.asarray(req.com1)
         centre = (r0[:2] + r1[:2]) / 2
-        half = np.abs(r1[:2] - r0[:2]) / 2 + excursion(req.duration, DYNAMIC.friction, 10, DYNAMIC.gravity, 0.0)
+        half = np.abs(r1[:2] - r0[:2]) / 2 + excursion(req.duration, pyramid_friction(DYNAMIC), 10, DYNAMIC.gravity, 0.0)
         ceiling = support_height(req.stance_feet, lo, hi, centre, half)
         feet = np.asarray(req.stance_feet)
         normal = np.cross(feet[1] - feet[0], feet[2] - feet[0])
@@ -90,7 +91,7 @@ def test_wrong_multipliers_cannot_refute(fast, left_to_nlp):
     in place of the solver's, no request is refuted (the bound stays ≤ 0 on every one), while the real
     multipliers refute some."""
     hop = HopBound(fast)
-    mu = DYNAMIC.friction
+    mu = pyramid_friction(DYNAMIC)
     real = sum(hop.refute(r, mu) is not None for r in left_to_nlp[:20])
     rng = np.random.default_rng(1)
     n_rows = hop._matrix(float(left_to_nlp[0].duration), mu).shape[0]
@@ -140,7 +141,7 @@ def test_off_or_default_robot_it_leaves_requests_alone(left_to_nlp):
     assert all(off.check(r).stage is Stage.NLP for r in left_to_nlp[:5])
     default = TFM(tfm_cfg=TFMConfig(**UNCAPPED))
     slow = [dataclasses.replace(r, duration=0.5) for r in left_to_nlp[:15]]
-    assert all(default.hop.refute(r, default.robot.cfg.friction) is None for r in slow)
+    assert all(default.hop.refute(r, default.mu) is None for r in slow)
 
 
 def test_the_stage_bench_accounts_for_every_step():

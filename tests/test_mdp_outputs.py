@@ -1,9 +1,9 @@
 """The MDP core's outputs on recorded, seeded episodes: a regression lock for optimisations of its step.
 
 tests/data/mdp_outputs.npz holds seeded episodes, every step's input state and outputs (`rollout()` below;
-re-recorded in issue 29 by today's implementation, which had replayed the earlier fixture, recorded before the
-vectorised rewrite of actors/mdp.py, actors/reach.py and common/robot.py's box helpers, bit for bit on the
-machine that recorded that one). The test replays each step from its recorded input state (episode from its
+re-recorded when the MDP began to check swing paths (EnvConfig.swing_path) and to plan friction inside the cone
+(common.robot.pyramid_friction): both change picks and the dynamic regime's refutations on purpose; the fixture
+before them had replayed its predecessor bit for bit). The test replays each step from its recorded input state (episode from its
 seed, the same action, a deterministic checker), so the comparison does not depend on how earlier steps
 rounded, and checks:
 
@@ -64,6 +64,7 @@ SCENARIOS = (
     ("E2", 400, "default", "uniform", 500, 1, 40,  # the paper's selectors: euclidean candidates, all mapped
      {"candidate_metric": "euclidean", "selector_mapping": "all", "selector_ranking": "reached"}),
     ("E3", 600, "default", "uniform", 510, 1, 40, {"stance_slide": False, "cramped_landing": 0.0}),
+    ("E2", 400, "default", "uniform", 520, 1, 40, {"swing_path": False}),  # swings unchecked
 )
 
 

@@ -13,6 +13,7 @@ from actors.env import make_checker
 from actors.mdp import PileMDP
 from common import plan as P
 from common.config import EnvConfig, regime_robot
+from common.robot import pyramid_friction
 from deploy import export
 
 
@@ -73,7 +74,7 @@ def test_check_plan_ok_on_tfm_plan(tfm_plan):
     assert report["ok"], report["failures"]
     assert report["checked_steps"] == len(plan["steps"]) >= 5 and report["unchecked_steps"] == 0
     assert report["max_residual"] <= 1e-4
-    assert report["max_friction_ratio"] <= mdp.cfg.robot.friction + 1e-5
+    assert report["max_friction_ratio"] <= pyramid_friction(mdp.cfg.robot) + 1e-5
     assert report["max_box"] <= 1.0 + 1e-5 and report["max_fk_error_m"] < 1e-6
     assert report["min_normal_force_n"] >= 0.0
     assert report == plan["motion_check"]  # the export's report, reproduced from the JSON
@@ -86,15 +87,16 @@ def test_check_plan_ok_on_tfm_plan(tfm_plan):
 def test_dynamic_regime_plan_checks(dynamic_plan):
     """T = 0.12 s, μ = 0.15: the friction cones bind, the hop profile and the NLP give the witnesses."""
     mdp, plan = dynamic_plan
-    mu = plan["robot"]["friction"]
-    assert mu == pytest.approx(0.15) and plan["robot"]["step_duration"] == pytest.approx(0.12)
+    mu = plan["robot"]["friction_pyramid"]
+    assert plan["robot"]["friction"] == pytest.approx(0.15) and mu == pytest.approx(0.9 * 0.15 / math.sqrt(2))
+    assert plan["robot"]["step_duration"] == pytest.approx(0.12)
     report = P.check_plan(plan)
     assert report["ok"], report["failures"]
     assert report["max_residual"] <= 1e-4
     profiles = {s["motion"]["profile"] for s in plan["steps"]}
     assert "hop" in profiles, profiles
     assert 0.9 * mu <= report["max_friction_ratio"] <= mu + 1e-5  # friction binds
-    assert report["max_coulomb_ratio"] <= math.sqrt(2) * mu + 1e-5  # the pyramid's diagonal
+    assert report["max_coulomb_ratio"] <= math.sqrt(2) * mu + 1e-5 <= 0.9 * 0.15 + 1e-5  # inside the margin's cone
 
 
 def test_certifier_candidate_is_the_sine_witness(tfm_plan):
@@ -108,9 +110,9 @@ def test_certifier_candidate_is_the_sine_witness(tfm_plan):
     req = mdp.propose(state, np.array([0.5, 0.0, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0])).request
     w = tfm.witness(req)
     assert w is not None and w.profile == "sine" and not w.lp
-    assert np.allclose(tfm.certifier.candidate(req, cfg.robot.friction), w.z, atol=1e-12)
+    assert np.allclose(tfm.certifier.candidate(req, tfm.mu), w.z, atol=1e-12)
     with pytest.raises(ValueError, match="profile must be one of"):
-        tfm.certifier.candidate(req, cfg.robot.friction, "square")
+        tfm.certifier.candidate(req, tfm.mu, "square")
 
 
 def _step_with_motion(plan):
@@ -182,7 +184,7 @@ def test_kinematic_plan_in_the_dynamic_regime():
     mdp, plan = _plan("dynamic", "kinematic", 10)
     report = P.check_plan(plan)
     assert report["ok"] and report["unchecked_steps"] == len(plan["steps"]) and report["checked_steps"] == 0
-    assert report["unchecked_max_friction_ratio"] > plan["robot"]["friction"]
+    assert report["unchecked_max_friction_ratio"] > plan["robot"]["friction_pyramid"]
     assert all(isinstance(s["motion"]["tfm_feasible"], bool) for s in plan["steps"])
     assert any(not s["motion"]["tfm_feasible"] for s in plan["steps"])  # the full TFM rejects some of them
 

@@ -285,12 +285,13 @@ def test_repairs_stay_within_the_friction_bound_where_the_tfm_decides():
     search grid at the action scale, its nearest non-zero move is 10 mm, beyond the bound of ~9.5 mm). Episodes
     start alike whatever decides them, and the default regime is unchanged by the switch."""
     from common.config import regime_robot
+    from common.robot import pyramid_friction
     from common.transition import Stage
     from feasibility_workers.refutation import friction_reach
     from feasibility_workers.tfm import TFM
 
     robot = regime_robot("dynamic")
-    bound = friction_reach(robot.step_duration, robot.friction, 10, robot.gravity, 1e-5)
+    bound = friction_reach(robot.step_duration, pyramid_friction(robot), 10, robot.gravity, 1e-5)
     variants = {"capped": {}, "grid": dict(reach_within_friction=False), "kinematic": dict(feasibility="kinematic")}
     mdps = {k: PileMDP(EnvConfig(kind="E2", n_piles=400, robot=robot, **kw)) for k, kw in variants.items()}
     assert mdps["capped"].reach.scale[0] < bound < mdps["grid"].reach.scale[0] == mdps["kinematic"].reach.scale[0]

@@ -12,7 +12,7 @@ from conftest import UNCAPPED
 
 from bench.requests import record_requests
 from common.config import RobotConfig, TFMConfig, regime_robot
-from common.robot import Hexapod
+from common.robot import Hexapod, pyramid_friction
 from common.transition import Reason, Stage
 from feasibility_workers.refutation import friction_reach
 from feasibility_workers.tfm import TFM
@@ -33,7 +33,7 @@ def reference_dynamic() -> TFM:
 
 def reach(robot: RobotConfig) -> float:
     cfg = TFMConfig()
-    return friction_reach(robot.step_duration, robot.friction, cfg.n_intervals, robot.gravity, cfg.check_tol)
+    return friction_reach(robot.step_duration, pyramid_friction(robot), cfg.n_intervals, robot.gravity, cfg.check_tol)
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,7 @@ def test_the_bound_is_nearly_reached_and_never_passed(fast_dynamic, reference_dy
     """Flat ground, stance feet at their box centres: moves of 98 % of the bound along x, y and the diagonal are
     feasible for the reference NLP (and not refuted); 2 % beyond it they are refuted and the reference agrees."""
     robot, r = Hexapod(DYNAMIC), reach(DYNAMIC)
-    assert 0.009 < r < 0.01  # 0.45 μ g T² plus the tolerance's share
+    assert 0.006 < r < 0.0065  # 0.45 c g T² (c = 0.9 μ / √2, the inscribed pyramid) plus the tolerance's share
     for direction in ([1, 0, 0], [0, -1, 0], [1, 1, 0]):
         for scale, feasible in ((0.98, True), (1.02, False)):
             req = make_request(robot, COM, COM + scale * r * np.array(direction), duration=DYNAMIC.step_duration)
@@ -79,8 +79,8 @@ def test_the_bound_is_nearly_reached_and_never_passed(fast_dynamic, reference_dy
 
 
 def test_the_default_robot_is_never_refuted(fast):
-    """At T = 0.5 s and μ = 0.5 the bound is half a metre, beyond any move the stance boxes allow."""
-    assert reach(RobotConfig()) > 0.5
+    """At T = 0.5 s and μ = 0.5 the bound is a third of a metre, beyond any move the stance boxes allow."""
+    assert reach(RobotConfig()) > 0.3
     stages = {fast.check(r).stage for r in record_requests(60, seed=6)}
     assert Stage.REFUTATION not in stages and Stage.CERTIFICATE in stages
 

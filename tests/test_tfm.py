@@ -330,7 +330,7 @@ def test_feasible_trajectory_satisfies_dynamics_and_friction(fast, nlp_only, rob
         np.testing.assert_allclose(_euler_rate_matrix(th) @ (x[k + 1, 6:9] - th) / dt, w, atol=tol / dt)
     fz = f[..., 2]
     assert np.all(fz >= -tol * cfg.mass * G)
-    slack = cfg.friction * fz + tol * cfg.mass * G
+    slack = fast.mu * fz + tol * cfg.mass * G
     assert np.all(np.abs(f[..., 0]) <= slack) and np.all(np.abs(f[..., 1]) <= slack)
     legs = TRIPODS[1]
     for k in range(n + 1):
