@@ -277,29 +277,49 @@ class PileMDP:
             better = self.reach.best_landing(terrain, state, com, euler, options, intended[:2])
             if better is not None:
                 relanded, picks = not np.array_equal(better, picks), better
+        swing_nodes = None
         if self.cfg.swing_path:
-            picks = self._clear_picks(state, com, euler, cands, inside, picks)
-            if picks is None:
+            chosen = self._clear_picks(state, com, euler, cands, inside, picks)
+            if chosen is None:
                 return Proposal(None, com, euler, np.full(3, -1), repaired is not None, relanded, swing_blocked=True)
+            picks, swing_nodes = chosen
         request = TransitionRequest(
             com0=state.com, euler0=state.euler, com1=com, euler1=euler,
             stance_feet=state.feet[state.stance_legs], swing_feet=terrain.piles[picks],
             stance_tripod=state.tripod, duration=self.cfg.robot.step_duration,
+            leg_wrench=self._leg_wrench(state, com, euler, terrain.piles[picks], swing_nodes),
         )  # fmt: skip
         return Proposal(request, com, euler, picks, repaired is not None, relanded)
 
-    def _clear_picks(self, state: State, com, euler, cands, inside, picks) -> np.ndarray | None:
-        """EnvConfig.swing_path: `picks` with each swing leg whose pick has no clear swing path moved to the
-        nearest (in rank) of its other in-box candidates that has one; None if a leg has none."""
-        from common.plan import swing_clear
+    def _leg_wrench(self, state: State, com, euler, targets, swing_nodes=None) -> np.ndarray | None:
+        """The legs' wrench on the trunk along the step's nominal motion (common.plan.nominal_leg_wrench; the swing
+        feet at the nodes as `_clear_picks` found them, if given), None for massless legs (RobotConfig.leg_mass 0)."""
+        if self.cfg.robot.leg_mass == 0.0:
+            return None
+        from common.leg_dynamics import leg_wrench, nominal_motion
+        from common.plan import nominal_leg_wrench
 
-        n = self.cfg.tfm.n_intervals
-        d = np.sin(np.pi * np.arange(n) / n)  # the certificate's sine profile (certificate.profiles): d_0 = 0
-        s = np.concatenate([[0.0], np.cumsum(d / d.sum())])
-        t = np.linspace(0.0, self.cfg.robot.step_duration, n + 1)
-        path_com = state.com + s[:, None] * (com - state.com)
-        path_euler = state.euler + s[:, None] * (euler - state.euler)
-        piles, out = state.episode.terrain.piles, picks.copy()
+        c, n = self.cfg, self.cfg.tfm.n_intervals
+        if swing_nodes is None:
+            return nominal_leg_wrench(self.robot, n, c.robot.step_duration, state.com, state.euler, com, euler,
+                                      state.stance_legs, state.feet[state.stance_legs], state.swing_legs,
+                                      state.feet[state.swing_legs], targets, state.episode.terrain.piles)
+        _, path_com, path_euler = nominal_motion(n, c.robot.step_duration, state.com, state.euler, com, euler)
+        feet = np.repeat(state.feet[None], n + 1, axis=0)
+        feet[:, state.swing_legs] = np.stack(swing_nodes, axis=1)
+        return leg_wrench(self.robot, c.robot.step_duration, feet, path_com, path_euler)
+
+    def _clear_picks(self, state: State, com, euler, cands, inside, picks):
+        """EnvConfig.swing_path: (`picks` with each swing leg whose pick has no clear swing path moved to the
+        nearest (in rank) of its other in-box candidates that has one, each swing leg's foot at the nodes on its
+        path); None if a leg has none. The body moves on the certificate's sine profile
+        (common.leg_dynamics.nominal_motion)."""
+        from common.leg_dynamics import nominal_motion
+        from common.plan import swing_choice
+
+        t, path_com, path_euler = nominal_motion(self.cfg.tfm.n_intervals, self.cfg.robot.step_duration, state.com,
+                                                 state.euler, com, euler)
+        piles, out, nodes = state.episode.terrain.piles, picks.copy(), []
         for j, leg in enumerate(state.swing_legs):
             options = cands[j][inside[j]] if inside[j].any() else cands[j]
             at = np.flatnonzero(options == picks[j])
@@ -308,13 +328,15 @@ class PileMDP:
             if options[k] != picks[j]:  # a pick from elsewhere (best_landing): tried first
                 options, order = np.concatenate([[picks[j]], options]), [0] + [i + 1 for i in order]
             for i in order:
-                if swing_clear(self.robot, int(leg), state.feet[leg], piles[options[i]], piles, t, path_com,
-                               path_euler):
+                clear, path = swing_choice(self.robot, int(leg), state.feet[leg], piles[options[i]], piles, t,
+                                           path_com, path_euler)
+                if clear:
                     out[j] = options[i]
+                    nodes.append(path)
                     break
             else:
                 return None
-        return out
+        return out, nodes
 
     def _candidates_ranked(self, terrain: Terrain, legs, com, euler):
         """The n_p candidates of each swing leg at a pose, whether each lies inside the leg's box there, and the

@@ -60,6 +60,12 @@ class RobotConfig:
     checkpoints keep it with m = 0, so they are evaluated in the model they learned: planned under the inscribed
     one without retraining, their moves need hops, and on validation seed 2 their E1/600 plans transferred 0 of
     30 against 21 of 30)."""
+    leg_mass: float = 0.075
+    """Mass (kg) of each leg, part of `mass` (six legs: 0.45 kg, 15 %), as point masses along its links
+    (common.leg_dynamics.LINK_SHARES; physics.model.PhysicsConfig.link_mass simulates the same legs). The TFM's
+    dynamics carry the wrench the legs' motion along the step puts on the trunk (common.leg_dynamics); 0: massless
+    legs, the paper's single rigid body (the model the shipped policies were trained with, which their
+    checkpoints keep)."""
     gravity: float = 9.81
     step_duration: float = 0.5
     """Duration T of one tripod transition. Not in the paper. Small servo hexapods walk a tripod stride at about

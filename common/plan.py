@@ -80,6 +80,7 @@ import os
 import numpy as np
 
 from common.config import RobotConfig, TerrainConfig
+from common.leg_dynamics import WRENCH_COLUMNS, leg_wrench, nominal_motion
 from common.robot import Hexapod, euler_to_matrix, pyramid_friction, rotation_rows
 
 SCHEMA = "hexapod-plan"
@@ -316,17 +317,43 @@ def _deficits(paths, p0, p1, piles, reach: float = CONTACT, margin: float = 0.00
 def swing_clear(robot: Hexapod, leg: int, p0, p1, piles, t_nodes, com, euler, samples: int = SWING_SAMPLES) -> bool:
     """Whether the lift rule has a clear path for leg `leg` (0-based) from p0 to p1 along a body motion (nodes
     t_nodes, com, euler (N+1, 3)): what `plan_swing` reports as swing_ok for that leg."""
+    return swing_choice(robot, leg, p0, p1, piles, t_nodes, com, euler, samples)[0]
+
+
+def swing_choice(robot: Hexapod, leg: int, p0, p1, piles, t_nodes, com, euler,
+                 samples: int = SWING_SAMPLES) -> tuple[bool, np.ndarray]:
+    """(clear, the foot at the nodes (N+1, 3)) of the path `plan_swing` uses for one leg (module docstring)."""
     t_nodes = np.asarray(t_nodes, float)
     t = np.linspace(0.0, t_nodes[-1], samples * (len(t_nodes) - 1) + 1)
     com_s, euler_s = body_pose_at(t_nodes, com, euler, t)
     piles = None if piles is None else np.asarray(piles, float).reshape(-1, 3)
-    return bool(_tries(robot, leg, p0, p1, piles, t / t_nodes[-1], com_s, euler_s).clear().any())
+    tries = _tries(robot, leg, p0, p1, piles, t / t_nodes[-1], com_s, euler_s)
+    k, ok = tries.chosen()
+    if k is None:
+        apex = swing_apex(p0, p1, tries.piles, 0.0)
+        return False, swing_point(p0, p1, apex, t_nodes / t_nodes[-1], (0.0, 0.0), RISES[-1])
+    return ok, tries.paths[k][::samples]
 
 
 def _tries(robot: Hexapod, leg: int, p0, p1, piles, tau, com, euler) -> SwingTries:
     """The lift rule's tries for one leg: the first alone where it is clear (it is then the one used), else all."""
     first = SwingTries(robot, leg, p0, p1, piles, tau, com, euler, count=1)
     return first if (first.clear() & first.inner)[0] else SwingTries(robot, leg, p0, p1, piles, tau, com, euler)
+
+
+def nominal_leg_wrench(robot: Hexapod, n: int, duration: float, com0, euler0, com1, euler1, stance_legs,
+                       stance_feet, swing_legs, p0, p1, piles) -> np.ndarray:
+    """The legs' wrench on the trunk (common.leg_dynamics.leg_wrench, (N, 9)) along a step's nominal motion: the
+    body on the sine profile (`leg_dynamics.nominal_motion`), the stance feet fixed, the swing feet on the lift
+    rule's path along that body motion (`plan_swing`, over `piles`). What the MDP puts in a TransitionRequest
+    and `check_plan` re-derives. Zeros without computing anything for massless legs."""
+    if robot.cfg.leg_mass == 0.0:
+        return np.zeros((n, WRENCH_COLUMNS))
+    t, com, euler = nominal_motion(n, duration, com0, euler0, com1, euler1)
+    swing = plan_swing(robot, swing_legs, p0, p1, piles, t, com, euler)
+    feet = node_feet(stance_legs, stance_feet, swing_legs, p0, p1, swing["swing_apex_z"], t, swing["swing_bulge"],
+                     swing["swing_rise"])
+    return leg_wrench(robot, duration, feet, com, euler)
 
 
 def piles_near(piles, p0, p1):
@@ -417,12 +444,19 @@ def _tuples(v):
     return tuple(_tuples(a) for a in v) if isinstance(v, list) else v
 
 
+OLDER_MODEL = {"leg_mass": 0.0, "friction_margin": 0.0, "outer_pyramid": True}
+"""The planner's model for plans whose robot predates these RobotConfig fields: massless legs, the paper's
+friction pyramid around the cone, no margin (what they were planned and checked with)."""
+
+
 def robot_config(plan: dict) -> RobotConfig:
     """The RobotConfig a plan was made with: plan["robot"]["config"] (schema 2), else the defaults with the
-    summary's mass, step_duration and (if present) friction."""
+    summary's mass, step_duration and (if present) friction; fields the plan's robot does not name that the
+    planner's model gained later are read as OLDER_MODEL."""
     summary = plan.get("robot", {})
     names = {f.name for f in dataclasses.fields(RobotConfig)}
     given = summary.get("config") or {k: summary[k] for k in ("mass", "step_duration", "friction") if k in summary}
+    given = {**OLDER_MODEL, **given}
     return RobotConfig(**{k: _tuples(v) for k, v in given.items() if k in names})
 
 
@@ -453,10 +487,10 @@ def _angles(q) -> np.ndarray:
     return np.array([[[np.nan if v is None else v for v in leg] for leg in node] for node in q], dtype=float)
 
 
-def dynamics_rows(robot: Hexapod, motion: dict, stance_feet) -> dict[str, float]:
+def dynamics_rows(robot: Hexapod, motion: dict, stance_feet, legs=None) -> dict[str, float]:
     """Largest |defect| of each row family of the explicit-Euler SRBD at the nodes (scaled units; module
     docstring): "position" m, "velocity" m/s, "attitude" rad, "angular velocity" rad/s, and "euler_rate" (the
-    stored θ̇ against E⁻¹ ω)."""
+    stored θ̇ against E⁻¹ ω). legs: the legs' wrench (N, 9) (common.leg_dynamics), None for massless legs."""
     c = robot.cfg
     t = np.asarray(motion["t"], float)
     r, v = np.asarray(motion["com"], float), np.asarray(motion["com_velocity"], float)
@@ -465,6 +499,11 @@ def dynamics_rows(robot: Hexapod, motion: dict, stance_feet) -> dict[str, float]
     dt, inertia, feet = np.diff(t)[:, None], np.asarray(c.inertia, float), np.asarray(stance_feet, float)
     gravity = np.array([0.0, 0.0, c.mass * c.gravity])
     torque = np.cross(feet[None] - r[:-1, None], f).sum(axis=1)  # Σ (p_i − r_k) × f_i, world
+    if legs is not None:  # M r̈ = Σ f − M g e_z + ΔF; the torque gains τ0 − S × (r̈ + g e_z)
+        legs = np.asarray(legs, float)
+        gravity = gravity - legs[:, 0:3]
+        lift = (v[1:] - v[:-1]) / dt + [0.0, 0.0, c.gravity]
+        torque = torque + legs[:, 3:6] - np.cross(legs[:, 6:9], lift)
     torque_body = np.einsum("kba,kb->ka", rotations(th[:-1]), torque)  # R_kᵀ τ
     rows = {
         "position": r[1:] - r[:-1] - dt * v[:-1],
@@ -490,13 +529,22 @@ def boundary_error(motion: dict, prev: dict, step: dict) -> float:
     return max(parts)
 
 
-def step_rows(robot: Hexapod, prev: dict, step: dict) -> dict:
-    """Every row family `check_plan` evaluates on one step's motion (prev: the pose before the step)."""
+def step_rows(robot: Hexapod, prev: dict, step: dict, piles=None) -> dict:
+    """Every row family `check_plan` evaluates on one step's motion (prev: the pose before the step; piles (n, 3)
+    the field's, for the legs' wrench along the step's nominal motion: `nominal_leg_wrench`, re-derived here, not
+    read from the plan; "leg_wrench" is its largest difference from the motion's recorded one, which a plan
+    written for massless legs does not have)."""
     m, c = step["motion"], robot.cfg
     stance, swing = np.asarray(step["stance_legs"]) - 1, np.asarray(step["swing_legs"]) - 1
     stance_feet = np.asarray(prev["feet"], float)[stance]
     p0, p1 = np.asarray(prev["feet"], float)[swing], np.asarray(step["feet"], float)[swing]
-    out = dynamics_rows(robot, m, stance_feet)
+    legs = nominal_leg_wrench(robot, len(m["t"]) - 1, float(step["duration"]), prev["com"], prev["euler"],
+                              step["com"], step["euler"], stance, stance_feet, swing, p0, p1, piles)
+    recorded = np.asarray(m.get("leg_wrench", np.zeros_like(legs)), float)
+    if piles is None and "leg_wrench" in m:
+        legs = recorded  # a field without pile positions: no swing path to re-derive it from
+    out = dynamics_rows(robot, m, stance_feet, legs)
+    out["leg_wrench"] = float(np.max(np.abs(recorded - legs), initial=0.0)) if recorded.shape == legs.shape else math.inf
     out["boundary"] = boundary_error(m, prev, step)
     # forces: unilateral and the pyramid (in units of m g), ratios over loaded feet
     f = np.asarray(m["stance_forces"], float) / (c.mass * c.gravity)
@@ -537,6 +585,9 @@ def step_rows(robot: Hexapod, prev: dict, step: dict) -> dict:
     return out
 
 
+LEG_WRENCH_TOL = 1e-9
+"""How far (N, N m, kg m) a motion's recorded leg_wrench may be from the one `check_plan` re-derives (the same
+function of the same numbers: only round-off)."""
 RESIDUAL_ROWS = ("position", "velocity", "attitude", "angular velocity", "euler_rate", "boundary")
 
 
@@ -549,6 +600,8 @@ def _step_failures(rows: dict, checked: bool, tol: float, fk_tol: float) -> list
             bad.append(f"normal force {rows['min_fz']:.2e} m g < 0 (unilateral row)")
         if rows["friction_row"] > tol:
             bad.append(f"friction pyramid exceeded by {rows['friction_row']:.2e} m g")
+        if rows["leg_wrench"] > LEG_WRENCH_TOL:
+            bad.append(f"leg_wrench {rows['leg_wrench']:.2e} off the legs' motion re-derived (or missing)")
         if rows["no_common_box"]:
             bad.append(f"stance legs {rows['no_common_box']} keep no box")
         if rows["box"] > 1.0 + tol:
@@ -606,12 +659,15 @@ def check_plan(plan: dict, robot: Hexapod | None = None, tol: float = CHECK_TOL,
                         "end poses: a step has unreachable joint angles")
     stats, swing_failed = {True: [], False: []}, []
     fk, swing_path, motionless, prev = end_fk, 0.0, 0, plan["start"]
+    field = plan.get("field")
+    piles = field.get("pile_positions") if isinstance(field, dict) else None
+    piles = None if piles is None else np.asarray(piles, float).reshape(-1, 3)
     for step in plan["steps"]:
         if step.get("motion") is None:
             motionless += 1
         else:
             checked = bool(step["motion"]["checked"])
-            rows = step_rows(robot, prev, step)
+            rows = step_rows(robot, prev, step, piles)
             stats[checked].append(rows)
             swing_failed += [] if rows["swing_ok"] else [step["index"]]
             fk, swing_path = max(fk, rows["fk"]), max(swing_path, rows["swing_path"])

@@ -42,11 +42,11 @@ __all__ = [
     "MESSAGE_TYPES",
 ]
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 """Bumped whenever a message's fields or the values they may hold change; peers with another version are
 rejected, not misread. 3: `Weights.learner` (the learner's incarnation). 4: a reply's stage may be
-"refutation". 5: `FeasibilityRequest.closed_form_tried`. (New message types, such as the planner's, leave the
-others as they were.)"""
+"refutation". 5: `FeasibilityRequest.closed_form_tried`. 6: a transition's `leg_wrench`. (New message types,
+such as the planner's, leave the others as they were.)"""
 
 ROOT = "hexapod"
 
@@ -244,7 +244,7 @@ def _one_of(values) -> Check:
 
 TRANSITION_SPEC = {
     **{k: _array(shape, "iuf") for k, shape in ARRAY_SHAPES.items()}, "stance_tripod": _one_of({0, 1}),
-    "duration": _float,
+    "duration": _float, "leg_wrench": _array((None, 9), "iuf"),
 }
 """Shape of `TransitionRequest.as_dict()` on the wire."""
 RESULT_SPEC = {

@@ -82,17 +82,24 @@ class TransitionRequest:
     """c of §3.2: 0 → legs 1, 3, 5 in stance; 1 → legs 2, 4, 6."""
     duration: float
     """T (s)."""
+    leg_wrench: np.ndarray | None = None
+    """(N, 9) per interval of the TFM's N: the wrench the moving legs put on the trunk along the step's nominal
+    motion (common.leg_dynamics: ΔF, τ0, S, world frame), or None / (0, 9) for massless legs."""
 
     def as_dict(self) -> dict:
-        """The wire form: float64 arrays (ARRAY_SHAPES), an int and a float."""
+        """The wire form: float64 arrays (ARRAY_SHAPES; leg_wrench (0, 9) when None), an int and a float."""
+        legs = np.zeros((0, 9)) if self.leg_wrench is None else self.leg_wrench
         return {**{k: np.asarray(getattr(self, k), dtype=np.float64) for k in ARRAY_SHAPES},
-                "stance_tripod": int(self.stance_tripod), "duration": float(self.duration)}
+                "stance_tripod": int(self.stance_tripod), "duration": float(self.duration),
+                "leg_wrench": np.asarray(legs, dtype=np.float64)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "TransitionRequest":
         """Build from a decoded mapping; arrays become float64. Shapes are checked by the TFM, not here."""
+        legs = np.asarray(d["leg_wrench"], dtype=np.float64)
         return cls(**{k: np.asarray(d[k], dtype=np.float64) for k in ARRAY_SHAPES},
-                   stance_tripod=int(d["stance_tripod"]), duration=float(d["duration"]))
+                   stance_tripod=int(d["stance_tripod"]), duration=float(d["duration"]),
+                   leg_wrench=legs if legs.size else None)
 
 
 ARRAY_SHAPES: dict[str, tuple[int, ...]] = {

@@ -132,9 +132,10 @@ def step_motion(tfm, robot: Hexapod, record: StepRecord, piles: np.ndarray, kine
         trajectory = result.trajectory
         head = {"stage": stage, "profile": profile, "checked": True, "tfm_feasible": None}
     swing = before.swing_legs
+    legs = tfm.leg_wrench(req)
     return {**head, **build_motion(robot, trajectory["t"], trajectory["x"], trajectory["f"], before.stance_legs,
                                    before.feet[before.stance_legs], swing, before.feet[swing], after.feet[swing],
-                                   piles)}
+                                   piles), "leg_wrench": legs.tolist()}
 
 
 def build_plan(mdp: PileMDP, records: Sequence[StepRecord], source: dict | None = None, tfm=None,

@@ -2,7 +2,8 @@
 
     python -m deploy.transfer [--checkpoints checkpoints] [--episodes 100] [--seed 7] [--workers K] \\
         [--envs E1,E2,E3] [--piles 600,400] [--regimes default,dynamic] [--out-md docs/physics.md] \\
-        [--out-json transfer.json] [--png transfer.png] [--set physics.FIELD=V ...]
+        [--out-json transfer.json] [--png transfer.png] [--set physics.FIELD=V ...] [--perturb NAME] \
+        [--modes tfm,kinematic]
 
 Grid: terrain × Np × regime, and in each cell the policy trained with the TFM (planning with the TFM) and the
 kinematics-only policy (planning with the endpoint check), both executed the same way (deploy.simulate.simulate:
@@ -11,6 +12,9 @@ share of episodes whose plan a simulated robot actually carries out (PTR), next 
 (ASR) and, for kinematics-only plans, the share of their transitions the TFM accepts (ATR).
 Policies: <checkpoints>/<ENV>_<tfm|kinematic> (default regime) and <checkpoints>/dynamic/<ENV>_<tfm|kinematic>
 (dynamic regime); a missing one leaves its entries "—" with a note.
+
+--perturb NAME executes every plan under one perturbation the planner does not know (PERTURBATIONS: what a real
+robot meets), for the robustness table of docs/physics.md; it is shorthand for its --set items.
 
 Writes the Markdown table (--out-md), a JSON file and a PNG bar chart; prints the Markdown and, on the last line,
 a JSON summary.
@@ -33,6 +37,16 @@ from deploy.table2 import PAPER
 ENVS = ("E1", "E2", "E3")
 PILES = (600, 400)
 MODES = ("tfm", "kinematic")
+PERTURBATIONS = {
+    "friction-20%": ("physics.friction_scale=0.8",),
+    "legs+50%": ("physics.link_mass=0.045,0.045,0.0225",),
+    "piles+-3mm": ("physics.pile_height_noise=0.003",),
+    "kp-30%": ("physics.kp=70",),
+    "latency+1tick": ("controller.latency_ticks=1",),
+}
+"""--perturb: name → the deploy.simulate settings it stands for. The piles' Coulomb μ 20 % lower; every leg 50 %
+heavier (the trunk lighter by as much); each pile top up to 3 mm off its mapped height; the servos' stiffness
+30 % lower; every command one control tick late."""
 
 
 def checkpoint_path(root: str, env: str, mode: str, regime: str) -> str:
@@ -42,13 +56,13 @@ def checkpoint_path(root: str, env: str, mode: str, regime: str) -> str:
 
 
 def run_grid(root: str, episodes: int, seed: int, workers: int | None, envs, piles_grid, regimes,
-             settings: dict) -> dict:
+             settings: dict, modes=MODES) -> dict:
     from deploy.simulate import simulate
 
     cells, notes = [], []
     for regime in regimes:
         for env in envs:
-            for mode in MODES:
+            for mode in modes:
                 path = checkpoint_path(root, env, mode, regime)
                 if not os.path.isfile(path):
                     notes.append(f"{env} {regime} {mode}: no policy (no {path})")
@@ -163,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out-md", default="transfer.md", help="Markdown table (default %(default)s)")
     ap.add_argument("--out-json", default="transfer.json", help="JSON with every entry (default %(default)s)")
     ap.add_argument("--png", default="transfer.png", help="bar chart of PTR (default %(default)s)")
+    ap.add_argument("--perturb", default=None, choices=sorted(PERTURBATIONS),
+                    help="execute under one perturbation the planner does not know (PERTURBATIONS)")
+    ap.add_argument("--modes", default=",".join(MODES), help="policies per cell (default %(default)s)")
     a = ap.parse_args(argv)
     try:
         envs = [e for e in a.envs.split(",") if e]
@@ -171,10 +188,14 @@ def main(argv: list[str] | None = None) -> int:
         bad = [r for r in regimes if r not in REGIMES] + [e for e in envs if e not in ENVS]
         if bad or not envs or not piles or not regimes or a.episodes < 1:
             raise ValueError(f"bad grid: unknown {bad}" if bad else "empty grid or --episodes < 1")
-        settings = parse_settings(a.set)
+        modes = [m for m in a.modes.split(",") if m]
+        if not modes or any(m not in MODES for m in modes):
+            raise ValueError(f"--modes must name some of {list(MODES)}, got {a.modes!r}")
+        settings = parse_settings(list(a.set) + list(PERTURBATIONS.get(a.perturb, ())))
         if not os.path.isdir(a.checkpoints):
             raise FileNotFoundError(f"no checkpoint directory {a.checkpoints}")
-        result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, envs, piles, regimes, settings)
+        result = run_grid(a.checkpoints, a.episodes, a.seed, a.workers, envs, piles, regimes, settings, modes)
+        result["config"]["perturb"] = a.perturb
     except (ValueError, FileNotFoundError) as exc:
         print(f"deploy.transfer: error: {exc}", file=sys.stderr)
         return 2

@@ -212,9 +212,11 @@ class Certifier:
         states = [ca.vertcat(r[k], v[k], th[k], w[k]) for k in range(1, n)]
         forces, least_norm = [], []
         for k in range(n):
-            force = (cfg.mass * (v[k + 1] - v[k]) / dt + ca.DM([0.0, 0.0, mg])) / mg  # Σ u_i
+            legs, acc = L.legs(p, k), (v[k + 1] - v[k]) / dt  # the legs' wrench (common.leg_dynamics)
+            force = (cfg.mass * acc + ca.DM([0.0, 0.0, mg]) - legs[0:3]) / mg  # Σ u_i
             tau_body = inertia * (w[k + 1] - w[k]) / dt + ca.cross(w[k], inertia * w[k])
-            tau = rotation(th[k], ca) @ tau_body / mg  # Σ (p_i − r_k) × u_i, world frame
+            lift = acc + ca.DM([0.0, 0.0, cfg.gravity])
+            tau = (rotation(th[k], ca) @ tau_body - legs[3:6] + ca.cross(legs[6:9], lift)) / mg  # Σ (p_i − r_k) × u_i
             levers = [f - r[k] for f in feet]
             least_norm.append(_least_norm_forces(levers, force, tau))
             forces.append(_friction_forces(levers, least_norm[-1], force, p[L.p_mu]))
@@ -342,8 +344,11 @@ class Certifier:
         move = np.concatenate([xT[0:3] - x0[0:3], xT[6:9] - x0[6:9]])  # (6,) CoM, then attitude
         off0 = np.zeros((n + 1, 6))  # node offsets from the start at x = 0: the target's at node N
         off0[n] = move
-        lo_f = np.where(np.isfinite(s.lo0), s.lo0 + s.lo_move @ move, s.lo0)
-        hi_f = np.where(np.isfinite(s.hi0), s.hi0 + s.hi_move @ move, s.hi0)
+        legs = p[L.p_legs].reshape(n, 9)
+        mg = self.tfm.robot.cfg.mass * self.tfm.robot.cfg.gravity
+        shift = -(legs[:, 0:3] / mg).ravel()  # the legs' force in U_k: −ΔF_k / (m g)
+        lo_f = np.where(np.isfinite(s.lo0), s.lo0 + s.lo_move @ move + s.lo_legs @ shift, s.lo0)
+        hi_f = np.where(np.isfinite(s.hi0), s.hi0 + s.hi_move @ move + s.hi_legs @ shift, s.hi0)
         feet = p[L.p_feet].reshape(3, 3)
         centers, halves = p[L.p_centers].reshape(3, 3), p[L.p_halves].reshape(3, 3)
         scale = p[L.p_rots].reshape(3, 3, 3) / halves[:, :, None]  # box rows over their half-sizes, per foot
@@ -420,7 +425,12 @@ class Certifier:
         acc_off = inertia * (w_off[1:] - w_off[:-1]) / dt + np.cross(w_bar, inertia * w_bar)
         a = -np.einsum("kab,kbx->kax", rotation(th[:n]), acc_lin) / mg
         a[:, :, s.fi :] += arm.reshape(n, 3, 9 * n)
-        return a.reshape(3 * n, s.nx), (np.einsum("kab,kb->ka", rotation(th[:n]), acc_off) / mg).ravel()
+        # the legs' torque τ0 − S × (r̈ + g e_z) (common.leg_dynamics), r̈ the iterate's
+        legs = p[L.p_legs].reshape(n, 9)
+        v = np.concatenate([np.diff(nodes[:, 0:3], axis=0) / dt, np.zeros((1, 3))])
+        lift = np.diff(v, axis=0) / dt + [0.0, 0.0, cfg.gravity]
+        b = np.einsum("kab,kb->ka", rotation(th[:n]), acc_off) - legs[:, 3:6] + np.cross(legs[:, 6:9], lift)
+        return a.reshape(3 * n, s.nx), (b / mg).ravel()
 
     def _fix_forces(self, request, z: np.ndarray, mu: float) -> np.ndarray | None:
         """z with the forces of every interval that leaves a pyramid replaced by the null-space LP's, or None. An
@@ -495,6 +505,15 @@ class _PathLP:
             with np.errstate(invalid="ignore"):
                 self.lo_move[:, c] = np.where(np.isfinite(self.lo0), lo - self.lo0, 0.0)
                 self.hi_move[:, c] = np.where(np.isfinite(self.hi0), hi - self.hi0, 0.0)
+        # and in the legs' force ΔF_k / (m g), which shifts the net force U_k as a constant would
+        self.lo_legs, self.hi_legs = np.zeros((len(self.lo0), 3 * n)), np.zeros((len(self.lo0), 3 * n))
+        for j in range(3 * n):
+            unit = np.zeros((n, 6))
+            unit[j // 3, j % 3] = 1.0
+            _, lo, hi = self._rows(acc, unit, mu, torque)
+            with np.errstate(invalid="ignore"):
+                self.lo_legs[:, j] = np.where(np.isfinite(self.lo0), lo - self.lo0, 0.0)
+                self.hi_legs[:, j] = np.where(np.isfinite(self.hi0), hi - self.hi0, 0.0)
         self.cost = np.zeros(nx)
         self.cost[self.ti] = -1.0
         self.cost[self.ti + 1 :] = PATH_TILT_COST

@@ -31,7 +31,9 @@ t ≥ min_box (c + Aᵀλ)·x − λ⁺·uba + λ⁻·lba (weak duality, valid f
 error can cost a refutation, never a verdict.
 
 In the dynamic regime this refutes ~70 % of the requests the NLP would reject after running to its cap
-(tests/test_hop.py). It runs only on moves beyond half the friction bound (`FROM_REACH`), so never at the default
+(tests/test_hop.py). The relaxation is derived for massless legs: a request with a leg wrench
+(common.leg_dynamics) is never refuted here and goes to the NLP. It runs only on moves beyond half the friction
+bound (`FROM_REACH`), so never at the default
 robot.
 """
 
@@ -176,6 +178,9 @@ class HopBound:
         self._matrices, self._solver = {}, SparseLP("hop_bound")
 
     def refute(self, request, mu: float) -> str | None:
+        legs = getattr(request, "leg_wrench", None)
+        if legs is not None and np.any(legs):
+            return None  # the relaxation's rows and boxes are derived for massless legs (module docstring)
         tol, duration = self.tol, float(request.duration)
         r0, r1 = np.asarray(request.com0, float), np.asarray(request.com1, float)
         reach = friction_reach(duration, mu, self.n, self.gravity, tol)

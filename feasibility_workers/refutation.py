@@ -37,19 +37,33 @@ ROUND_OFF = 1e-12
 """Absolute slack (m) added to the bound, so that floating-point round-off can never refute a feasible move."""
 
 
-def friction_reach(duration: float, mu: float, n_intervals: int, gravity: float, tol: float) -> float:
+def friction_reach(duration: float, mu: float, n_intervals: int, gravity: float, tol: float,
+                   legs_up: float = 0.0) -> float:
     """The largest CoM move along x or y (m) that any point satisfying the NLP's translational and friction rows
-    within `tol` allows in one rest-to-rest transition of `duration` s (module docstring)."""
+    within `tol` allows in one rest-to-rest transition of `duration` s (module docstring). legs_up: Σ_k ΔF^z_k /
+    (m g) of the legs' wrench (common.leg_dynamics), the support the legs' motion takes off the feet (N − legs_up
+    replaces N in Σ S_k)."""
     n, dt = n_intervals, duration / n_intervals
     c = (n - 1) / 2
     slack = tol * n * (c * dt * (mu + 3 * gravity * dt + 1) + 1)
-    return mu * gravity * dt * dt * c * n + slack + ROUND_OFF
+    return mu * gravity * dt * dt * c * max(n - legs_up, 0.0) + slack + ROUND_OFF
 
 
-def refute(request, mu: float, n_intervals: int, gravity: float, tol: float) -> str | None:
-    """Why no point of the NLP can pass for this request (a message), or None when this stage cannot tell."""
-    reach = friction_reach(float(request.duration), mu, n_intervals, gravity, tol)
-    move = np.abs(np.asarray(request.com1, float)[:2] - np.asarray(request.com0, float)[:2])
+def refute(request, mu: float, n_intervals: int, gravity: float, tol: float, mass: float = 1.0) -> str | None:
+    """Why no point of the NLP can pass for this request (a message), or None when this stage cannot tell. With a
+    leg wrench (ΔF_k: the legs' force on the trunk, per interval; `mass` the robot's), the rows' accelerations
+    gain ΔF_k / m: the move less dt² Σ_j w_j ΔF_j / m is what the feet's forces must make, and the vertical
+    rest-to-rest row gives Σ S_k = N − Σ ΔF^z_k / (m g) (module docstring's sums, with that term)."""
+    n, duration = n_intervals, float(request.duration)
+    legs = getattr(request, "leg_wrench", None)
+    shift, legs_up = np.zeros(2), 0.0
+    if legs is not None and np.size(legs):
+        force = np.asarray(legs, float)[:, 0:3] / mass  # (N, 3) accelerations
+        w = n - 1 - np.arange(n) - (n - 1) / 2
+        shift = (duration / n) ** 2 * (w @ force[:, :2])
+        legs_up = float(force[:, 2].sum()) / gravity
+    reach = friction_reach(duration, mu, n, gravity, tol, legs_up)
+    move = np.abs(np.asarray(request.com1, float)[:2] - np.asarray(request.com0, float)[:2] - shift)
     axis = int(np.argmax(move))
     if move[axis] <= reach:
         return None

@@ -37,6 +37,7 @@ import casadi as ca
 import numpy as np
 
 from common.config import RobotConfig, TerrainConfig, TFMConfig
+from common.leg_dynamics import WRENCH_COLUMNS
 from common.robot import TRIPODS, Hexapod, pyramid_friction, rotation_rows
 from common.transition import ARRAY_SHAPES, FeasibilityResult, Reason, Stage, TransitionRequest
 from feasibility_workers.refutation import refute
@@ -66,13 +67,15 @@ _ACCEPTABLE_STATUS = "Solved_To_Acceptable_Level"
 
 # ----- stage 1: input validation ---------------------------------------------------------------------------------
 def validate(
-    request: TransitionRequest, field_bounds=DEFAULT_FIELD, margin: float = TFMConfig().field_margin
+    request: TransitionRequest, field_bounds=DEFAULT_FIELD, margin: float = TFMConfig().field_margin,
+    n_intervals: int | None = None,
 ) -> FeasibilityResult | None:
     """INVALID_INPUT result describing the first problem found, or None if the request is well formed.
 
-    Checked: array shapes, finiteness, stance tripod in {0, 1}, duration > 0, and every CoM / foot position
-    within `margin` of the field rectangle `field_bounds` (x_min, x_max, y_min, y_max). Far-off positions are a
-    caller bug (a frame or unit mix-up), not a transition the robot could attempt.
+    Checked: array shapes (leg_wrench: (n_intervals, 9) or empty), finiteness, stance tripod in {0, 1},
+    duration > 0, and every CoM / foot position within `margin` of the field rectangle `field_bounds` (x_min,
+    x_max, y_min, y_max). Far-off positions are a caller bug (a frame or unit mix-up), not a transition the robot
+    could attempt.
     """
     arrays = {}
     for name, shape in ARRAY_SHAPES.items():
@@ -88,6 +91,17 @@ def validate(
     if not np.isfinite(np.concatenate([a.ravel() for a in arrays.values()])).all():
         name = next(n for n, a in arrays.items() if not np.all(np.isfinite(a)))
         return _invalid(f"{name} contains NaN or inf: {arrays[name].tolist()}")
+    legs = getattr(request, "leg_wrench", None)
+    if legs is not None:
+        try:
+            legs = np.asarray(legs, dtype=float)
+        except (TypeError, ValueError) as exc:
+            return _invalid(f"leg_wrench is not numeric: {exc}")
+        rows_ok = legs.ndim == 2 and (not n_intervals or len(legs) == n_intervals)
+        if legs.size and not (rows_ok and legs.shape[1] == WRENCH_COLUMNS):
+            return _invalid(f"leg_wrench has shape {legs.shape}, expected ({n_intervals or 'N'}, {WRENCH_COLUMNS})")
+        if not np.all(np.isfinite(legs)):
+            return _invalid("leg_wrench contains NaN or inf")
     c = request.stance_tripod
     if isinstance(c, (bool, np.bool_)) or not isinstance(c, (int, np.integer)) or int(c) not in (0, 1):
         return _invalid(f"stance_tripod must be 0 or 1, got {c!r}")
@@ -227,16 +241,21 @@ def euler_rate_inverse(theta, lib=np):
     return o.matrix([[1, sp * tt, cp * tt], [0, cp, -sp], [0, sp / ct, cp / ct]])
 
 
-def srbd_rhs(robot: Hexapod, x, u, feet, lib=np):
+def srbd_rhs(robot: Hexapod, x, u, feet, lib=np, legs=None):
     """ẋ = F(x, u) of the single rigid body, eqs. (8)–(10) with body-frame ω, for scaled forces u at the stance
     feet (force = m g u): SX state (12, 1), forces (9, 1), feet (3, 3) → (12, 1); numpy states (..., 12),
-    forces (..., 3, 3), feet (3, 3) → (..., 12). The torque is Σ (p_i − r) × f_i."""
+    forces (..., 3, 3), feet (3, 3) → (..., 12). The torque is Σ (p_i − r) × f_i. legs: the legs' wrench
+    (common.leg_dynamics: ΔF, τ0, S) of each state's interval, SX (9, 1) or numpy (..., 9); None: massless legs
+    — M r̈ = Σ f − M g e_z + ΔF, and the torque gains τ0 − S × (r̈ + g e_z)."""
     o, cfg = _ops(lib), robot.cfg
     r, v, th, w = (o.part(x, 3 * k, 3 * k + 3) for k in range(4))
     inertia = o.const(cfg.inertia)
     forces = [cfg.mass * cfg.gravity * o.force(u, i) for i in range(3)]
     acc = (forces[0] + forces[1] + forces[2]) / cfg.mass + o.const([0.0, 0.0, -cfg.gravity])
     torque = sum(o.cross(o.foot(feet, i) - r, forces[i]) for i in range(3))
+    if legs is not None:
+        acc = acc + o.part(legs, 0, 3) / cfg.mass
+        torque = torque + o.part(legs, 3, 6) - o.cross(o.part(legs, 6, 9), acc + o.const([0.0, 0.0, cfg.gravity]))
     torque_body = o.matvec(rotation(th, lib), torque, transpose=True)  # Rᵀ τ
     w_dot = (torque_body - o.cross(w, inertia * w)) / inertia
     return o.concat([v, acc, o.matvec(euler_rate_inverse(th, lib), w), w_dot])
@@ -258,11 +277,17 @@ class _Layout:
         self.n_states = (n - 1) * NX
         self.nz = self.n_states + n * NU
         # p = (x0 (12), xT (12), stance feet (9), T, μ, box centres (9, body frame), leg rotations (27),
-        #      box half-sizes (9)): the stance legs' boxes (`stance_boxes`)
+        #      box half-sizes (9)): the stance legs' boxes (`stance_boxes`); the legs' wrench (9 N, row-major
+        #      (N, 9): common.leg_dynamics)
         self.p_x0, self.p_xT, self.p_feet = slice(0, 12), slice(12, 24), slice(24, 33)
         self.p_T, self.p_mu = 33, 34
         self.p_centers, self.p_rots, self.p_halves = slice(35, 44), slice(44, 71), slice(71, 80)
-        self.np = 80
+        self.p_legs = slice(80, 80 + WRENCH_COLUMNS * n)
+        self.np = 80 + WRENCH_COLUMNS * n
+
+    def legs(self, p, k: int):
+        """Interval k's leg wrench (9,) in a parameter vector."""
+        return p[self.p_legs][WRENCH_COLUMNS * k : WRENCH_COLUMNS * (k + 1)]
 
     def states(self, z):
         return z[: self.n_states]
@@ -356,7 +381,7 @@ class TFM:
 
         g_dyn, g_box, g_fric = [], [], []
         for k in range(n):
-            g_dyn.append(xs[k + 1] - xs[k] - dt * srbd_rhs(self.robot, xs[k], us[k], feet, ca))
+            g_dyn.append(xs[k + 1] - xs[k] - dt * srbd_rhs(self.robot, xs[k], us[k], feet, ca, L.legs(p, k)))
             for i in range(3):
                 ux, uy, uz = us[k][3 * i], us[k][3 * i + 1], us[k][3 * i + 2]
                 g_fric += [ux - mu * uz, -ux - mu * uz, uy - mu * uz, -uy - mu * uz]
@@ -408,8 +433,15 @@ class TFM:
         centers, halves = stance_boxes(self.robot, request)
         return np.concatenate([
             *_rest_states(request), np.asarray(request.stance_feet, float).ravel(), [request.duration, mu],
-            centers.ravel(), self.robot.leg_rot[legs].ravel(), halves.ravel(),
+            centers.ravel(), self.robot.leg_rot[legs].ravel(), halves.ravel(), self.leg_wrench(request).ravel(),
         ])
+
+    def leg_wrench(self, request: TransitionRequest) -> np.ndarray:
+        """(N, 9) the request's leg wrench (zeros for massless legs: None or empty)."""
+        legs = getattr(request, "leg_wrench", None)
+        if legs is None or not np.size(legs):
+            return np.zeros((self.cfg.n_intervals, WRENCH_COLUMNS))
+        return np.asarray(legs, float)
 
     def initial_guess(self, request: TransitionRequest) -> np.ndarray:
         """Linear interpolation of the states (velocities zero, as at both ends), each leg carrying m g / 3."""
@@ -441,7 +473,7 @@ class TFM:
         dt = request.duration / self.cfg.n_intervals
         feet = np.asarray(request.stance_feet, float)
         legs = TRIPODS[int(request.stance_tripod)]
-        defect = xs[1:] - xs[:-1] - dt * srbd_rhs(robot, xs[:-1], us, feet)
+        defect = xs[1:] - xs[:-1] - dt * srbd_rhs(robot, xs[:-1], us, feet, legs=self.leg_wrench(request))
         body = np.einsum("kba,kjb->kja", rotation(xs[:, 6:9]), feet[None] - xs[:, None, 0:3])  # Rᵀ (p − r)
         centers, halves = stance_boxes(robot, request)
         box = np.einsum("jab,kjb->kja", robot.leg_rot[legs], body - centers) / halves
@@ -508,7 +540,7 @@ class TFM:
         return result
 
     def _pre_check(self, request: TransitionRequest) -> FeasibilityResult | None:
-        bad = validate(request, self.field_bounds, self.cfg.field_margin)
+        bad = validate(request, self.field_bounds, self.cfg.field_margin, self.cfg.n_intervals)
         if bad is not None:
             return bad
         reason = endpoint_check(self.robot, request)
@@ -522,14 +554,14 @@ class TFM:
             return None
         cfg = self.robot.cfg
         why = refute(request, self.mu if mu is None else mu, self.cfg.n_intervals, cfg.gravity,
-                     self.cfg.check_tol)
+                     self.cfg.check_tol, cfg.mass)
         return None if why is None else FeasibilityResult(False, Reason.DYNAMICS, message=why,
                                                           stage=Stage.REFUTATION)
 
     def _hop(self, request: TransitionRequest, mu: float | None) -> FeasibilityResult | None:
         """The hop bound's rejection (stage REFUTATION) of a request no witness was found for, or None."""
-        if self.hop is None:
-            return None
+        if self.hop is None or self.leg_wrench(request).any():
+            return None  # the bound's rows and boxes are derived for massless legs: no refutation with a leg wrench
         why = self.hop.refute(request, self.mu if mu is None else mu)
         return None if why is None else FeasibilityResult(False, Reason.DYNAMICS, message=why,
                                                           stage=Stage.REFUTATION)

@@ -29,6 +29,7 @@ path is reachable from there at its samples); a target still out of reach keeps 
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 
@@ -56,6 +57,15 @@ class ControllerConfig:
     """Add the legs' own bias forces (gravity, velocity terms) at the measured state."""
     settle_s: float = 0.5
     """Time (s) the robot holds its start pose before the first step (the plan starts at rest)."""
+    inertia_feedforward: bool = True
+    """Add the legs' inertial torques M_legs q̈* for the targets' acceleration (second difference of successive
+    targets within a step; the joint block of MuJoCo's mass matrix at the measured state), so the swing legs
+    follow the lift rule's path in time and their reaction on the trunk is the one the planner modelled. On
+    validation seed 2 (dynamic E1/600, 30 episodes): a policy trained under the legs' mass 16 → 22 transferred,
+    the shipped one 21 → 21, the shipped default-regime E2/600 28 → 28 (docs/physics.md)."""
+    latency_ticks: int = 0
+    """Control ticks between a command's computation and its reaching the servos (the robustness table's
+    latency, deploy.transfer --perturb): each tick applies the command computed that many ticks before."""
 
 
 def _span(ids) -> slice:
@@ -143,7 +153,9 @@ class TrackingController:
         self._jac = np.zeros((3, model.nv))
         self._swing_end = np.zeros((6, 3))
         self._apex = np.zeros(6)
-        self._q_prev = None
+        self._q_prev, self._rate_prev = None, None
+        self._mass = np.zeros((model.nv, model.nv))
+        self._sent = collections.deque(maxlen=self.cfg.latency_ticks + 1)  # commands on their way to the servos
 
     # ----- what the robot knows -------------------------------------------------------------------------------
     @staticmethod
@@ -200,7 +212,7 @@ class TrackingController:
         the step's targets on the tick grid. Returns the step's number of ticks."""
         s = self.track.steps[j]
         self.step = j
-        self._q_prev = None  # targets jump a little where the feet's roles change: no rate across steps
+        self._q_prev = self._rate_prev = None  # targets jump where the feet's roles change: no rate across steps
         self.anchor = self.feet_estimate(d)
         self.stance, self.swing = np.asarray(s["stance_legs"]) - 1, np.asarray(s["swing_legs"]) - 1
         self.plan_ticks = tk = self.track.ticks(j)
@@ -226,11 +238,10 @@ class TrackingController:
         self._apply(d, self.stance, tk["forces"][k], tk["dt"][k])
 
     def _apply(self, d: mujoco.MjData, stance, forces, dt: float) -> None:
-        q = self.q_target.ravel()
-        d.ctrl[self.servo] = q
+        q = self.q_target.ravel().copy()
         rate = (q - self._q_prev) / dt if self._q_prev is not None else 0.0
-        d.ctrl[self.rate] = rate if self.cfg.rate_reference else 0.0
-        self._q_prev = q.copy()
+        accel = (rate - self._rate_prev) / dt if self._rate_prev is not None else None
+        self._q_prev, self._rate_prev = q.copy(), (rate if self._q_prev is not None else None)
         tau = np.zeros(18)
         if self.cfg.gravity_compensation:
             tau += d.qfrc_bias[self.dadr]
@@ -239,5 +250,10 @@ class TrackingController:
                 mujoco.mj_jacSite(self.m, d, self._jac, None, self.sites[leg])
                 c = self._d0 + 3 * leg
                 tau[3 * leg:3 * leg + 3] -= f @ self._jac[:, c:c + 3]
-        d.ctrl[self.ff] = tau
+        if self.cfg.inertia_feedforward and accel is not None:
+            mujoco.mj_fullM(self.m, d, self._mass)
+            block = self._mass[self.dadr, self.dadr]
+            tau += block @ accel
+        self._sent.append((q, rate if self.cfg.rate_reference else 0.0, tau))
+        d.ctrl[self.servo], d.ctrl[self.rate], d.ctrl[self.ff] = self._sent[0]  # the oldest still on its way
 

@@ -85,6 +85,11 @@ class PhysicsConfig:
     """Contact (time constant s, damping ratio): stiffer than MuJoCo's 0.02 s, ≥ 2 timesteps."""
     solimp: tuple[float, float, float] = (0.95, 0.99, 0.001)
     """Contact impedance (dmin, dmax, width m)."""
+    pile_height_noise: float = 0.0
+    """Each pile top is built this much (m) off its mapped height at most, uniformly at random (seed
+    `pile_noise_seed`): a map error the planner does not know (the robustness table, deploy.transfer --perturb)."""
+    pile_noise_seed: int = 0
+    """Seed of those offsets (drawn over the piles in field order)."""
     field_radius: float = 0.45
     """Piles farther than this (m) from every planned CoM are left out of the model."""
     ground_depth: float = 0.1
@@ -152,6 +157,9 @@ def field_xml(piles: np.ndarray, radius: float, phys: PhysicsConfig, mu: float) 
     """Pile cylinders (tops `foot_radius` below the pile heights) and the ground, as (xml, ground z)."""
     piles = np.asarray(piles, dtype=float).reshape(-1, 3)
     top = piles[:, 2] - phys.foot_radius
+    if phys.pile_height_noise:
+        noise = np.random.default_rng(phys.pile_noise_seed).uniform(-1.0, 1.0, len(piles))
+        top = top + phys.pile_height_noise * noise
     ground = (top.min() if len(top) else 0.0) - phys.ground_depth
     fr = f'friction="{mu:.6g} {phys.friction_torsion:.6g} 0.0001"'
     geoms = [f'<geom name="ground" type="plane" size="5 5 0.1" pos="0 0 {ground:.9g}" {fr} contype="1" '

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 
 import msgpack
@@ -178,7 +179,13 @@ def test_request_and_result_survive_the_wire():
     back = P.decode(P.encode(P.FeasibilityRequest.of(5, req))).transition_request()
     for name in ("com0", "euler0", "com1", "euler1", "stance_feet", "swing_feet"):
         np.testing.assert_array_equal(getattr(back, name), getattr(req, name))
-    assert back.stance_tripod == 1 and back.duration == 0.5
+    assert back.stance_tripod == 1 and back.duration == 0.5 and back.leg_wrench is None  # massless legs
+    legs = np.random.default_rng(3).normal(size=(10, 9))
+    back = P.decode(P.encode(P.FeasibilityRequest.of(6, dataclasses.replace(req, leg_wrench=legs))))
+    np.testing.assert_array_equal(back.transition_request().leg_wrench, legs)
+    with pytest.raises(ProtocolError, match="leg_wrench"):
+        bad = P.FeasibilityRequest.of(7, dataclasses.replace(req, leg_wrench=np.zeros((10, 8))))
+        P.decode(P.encode(bad))
     res = FeasibilityResult(False, Reason.DYNAMICS, 0.041, 30, "Maximum_Iterations_Exceeded")
     out = P.decode(P.encode(P.FeasibilityReply.of(5, res, "w2"))).feasibility_result()
     assert out == FeasibilityResult(False, Reason.DYNAMICS, 0.041, 30, "Maximum_Iterations_Exceeded")

@@ -347,7 +347,7 @@ def test_warmstart_switches_the_mdp_a_run_resumes_under(tmp_path):
     run = tmp_path / "run"
     assert warmstart.main(["--from", src, "--to", str(run), "--set", "env.robot.box_count=5"]) == 0
     before, after = ckpt.load(src), ckpt.load(str(run / "checkpoint.pt"))
-    model = {"robot.outer_pyramid": True, "robot.friction_margin": 0.0, "swing_path": False}  # the model it learned
+    model = {"robot.leg_mass": 0.0, "robot.outer_pyramid": True, "robot.friction_margin": 0.0, "swing_path": False}
     assert checkpoint_env(before) == {"robot.box_count": 3, **model}
     assert checkpoint_env(after) == {"robot.box_count": 5, **model}
     assert all(torch.equal(before["actor"][k], v) for k, v in after["actor"].items())

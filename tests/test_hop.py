@@ -4,6 +4,8 @@ proof does not trust the LP solver."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import UNCAPPED
@@ -16,7 +18,8 @@ from feasibility_workers.hop import REFUTE_MIN, HopBound, excursion, support_hei
 from feasibility_workers.lp import LPSolution
 from feasibility_workers.tfm import TFM, stance_boxes
 
-DYNAMIC = regime_robot("dynamic")
+DYNAMIC = dataclasses.replace(regime_robot("dynamic"), leg_mass=0.0)
+"""The regime with massless legs: the bound is derived for those (with a leg wrench it refutes nothing)."""
 
 
 @pytest.fixture(scope="module")
