@@ -296,18 +296,13 @@ class PileMDP:
         feet at the nodes as `_clear_picks` found them, if given), None for massless legs (RobotConfig.leg_mass 0)."""
         if self.cfg.robot.leg_mass == 0.0:
             return None
-        from common.leg_dynamics import leg_wrench, nominal_motion
         from common.plan import nominal_leg_wrench
 
-        c, n = self.cfg, self.cfg.tfm.n_intervals
-        if swing_nodes is None:
-            return nominal_leg_wrench(self.robot, n, c.robot.step_duration, state.com, state.euler, com, euler,
-                                      state.stance_legs, state.feet[state.stance_legs], state.swing_legs,
-                                      state.feet[state.swing_legs], targets, state.episode.terrain.piles)
-        _, path_com, path_euler = nominal_motion(n, c.robot.step_duration, state.com, state.euler, com, euler)
-        feet = np.repeat(state.feet[None], n + 1, axis=0)
-        feet[:, state.swing_legs] = np.stack(swing_nodes, axis=1)
-        return leg_wrench(self.robot, c.robot.step_duration, feet, path_com, path_euler)
+        c = self.cfg
+        return nominal_leg_wrench(self.robot, c.tfm.n_intervals, c.robot.step_duration, state.com, state.euler, com,
+                                  euler, state.stance_legs, state.feet[state.stance_legs], state.swing_legs,
+                                  state.feet[state.swing_legs], targets, state.episode.terrain.piles,
+                                  None if swing_nodes is None else np.stack(swing_nodes, axis=1))
 
     def _clear_picks(self, state: State, com, euler, cands, inside, picks):
         """EnvConfig.swing_path: (`picks` with each swing leg whose pick has no clear swing path moved to the

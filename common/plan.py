@@ -64,8 +64,8 @@ m (v_{k+1} − v_k) = dt (Σ f − m g e_z); θ_{k+1} = θ_k + dt E⁻¹(θ_k) �
 scaled units: the defects in the state's SI units (the velocity row divided by m, the rate row by I), force rows
 divided by m g; a TFM-accepted motion has them ≤ the TFM's check_tol (1e-5). Then f_z ≥ 0, the linearised
 friction pyramid max(|f_x|, |f_y|) ≤ c f_z inscribed in the Coulomb cone of the planning μ (c = (1 − m) μ / √2,
-`common.robot.pyramid_friction`: the plan's forces lie in the cone of μ, with the margin m), the stance boxes (the box each stance leg keeps, `common_box`, at
-every node), the boundary (the motion starts at the previous pose and ends at this one, at rest), FK at every
+`common.robot.pyramid_friction`: the plan's forces lie in the cone of μ, with the margin m), the stance boxes
+(the box each stance leg keeps, `common_box`, at every node), the boundary (the motion starts at the previous pose and ends at this one, at rest), FK at every
 node and the swing samples on the lift rule.
 """
 
@@ -342,17 +342,22 @@ def _tries(robot: Hexapod, leg: int, p0, p1, piles, tau, com, euler) -> SwingTri
 
 
 def nominal_leg_wrench(robot: Hexapod, n: int, duration: float, com0, euler0, com1, euler1, stance_legs,
-                       stance_feet, swing_legs, p0, p1, piles) -> np.ndarray:
+                       stance_feet, swing_legs, p0, p1, piles, swing_nodes=None) -> np.ndarray:
     """The legs' wrench on the trunk (common.leg_dynamics.leg_wrench, (N, 9)) along a step's nominal motion: the
     body on the sine profile (`leg_dynamics.nominal_motion`), the stance feet fixed, the swing feet on the lift
-    rule's path along that body motion (`plan_swing`, over `piles`). What the MDP puts in a TransitionRequest
+    rule's path along that body motion (`plan_swing`, over `piles`; or `swing_nodes`, (N+1, 3, 3), the swing
+    feet at the nodes where the caller has them from `swing_choice`). What the MDP puts in a TransitionRequest
     and `check_plan` re-derives. Zeros without computing anything for massless legs."""
     if robot.cfg.leg_mass == 0.0:
         return np.zeros((n, WRENCH_COLUMNS))
     t, com, euler = nominal_motion(n, duration, com0, euler0, com1, euler1)
-    swing = plan_swing(robot, swing_legs, p0, p1, piles, t, com, euler)
-    feet = node_feet(stance_legs, stance_feet, swing_legs, p0, p1, swing["swing_apex_z"], t, swing["swing_bulge"],
-                     swing["swing_rise"])
+    if swing_nodes is None:
+        swing = plan_swing(robot, swing_legs, p0, p1, piles, t, com, euler)
+        feet = node_feet(stance_legs, stance_feet, swing_legs, p0, p1, swing["swing_apex_z"], t,
+                         swing["swing_bulge"], swing["swing_rise"])
+    else:
+        feet = node_feet(stance_legs, stance_feet, swing_legs, p0, p1, np.zeros(3), t)
+        feet[:, np.asarray(swing_legs)] = swing_nodes
     return leg_wrench(robot, duration, feet, com, euler)
 
 
@@ -538,11 +543,14 @@ def step_rows(robot: Hexapod, prev: dict, step: dict, piles=None) -> dict:
     stance, swing = np.asarray(step["stance_legs"]) - 1, np.asarray(step["swing_legs"]) - 1
     stance_feet = np.asarray(prev["feet"], float)[stance]
     p0, p1 = np.asarray(prev["feet"], float)[swing], np.asarray(step["feet"], float)[swing]
-    legs = nominal_leg_wrench(robot, len(m["t"]) - 1, float(step["duration"]), prev["com"], prev["euler"],
-                              step["com"], step["euler"], stance, stance_feet, swing, p0, p1, piles)
-    recorded = np.asarray(m.get("leg_wrench", np.zeros_like(legs)), float)
-    if piles is None and "leg_wrench" in m:
+    recorded = np.asarray(m["leg_wrench"], float) if "leg_wrench" in m else None
+    if piles is None and recorded is not None:
         legs = recorded  # a field without pile positions: no swing path to re-derive it from
+    else:
+        legs = nominal_leg_wrench(robot, len(m["t"]) - 1, float(step["duration"]), prev["com"], prev["euler"],
+                                  step["com"], step["euler"], stance, stance_feet, swing, p0, p1, piles)
+    if recorded is None:
+        recorded = np.zeros_like(legs)
     out = dynamics_rows(robot, m, stance_feet, legs)
     out["leg_wrench"] = float(np.max(np.abs(recorded - legs), initial=0.0)) if recorded.shape == legs.shape else math.inf
     out["boundary"] = boundary_error(m, prev, step)

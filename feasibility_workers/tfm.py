@@ -560,8 +560,8 @@ class TFM:
 
     def _hop(self, request: TransitionRequest, mu: float | None) -> FeasibilityResult | None:
         """The hop bound's rejection (stage REFUTATION) of a request no witness was found for, or None."""
-        if self.hop is None or self.leg_wrench(request).any():
-            return None  # the bound's rows and boxes are derived for massless legs: no refutation with a leg wrench
+        if self.hop is None:
+            return None
         why = self.hop.refute(request, self.mu if mu is None else mu)
         return None if why is None else FeasibilityResult(False, Reason.DYNAMICS, message=why,
                                                           stage=Stage.REFUTATION)
